@@ -1,0 +1,26 @@
+"""`make bench`: every benchmark of sgrl in one run, so that ratios compare like with like.
+
+Usage: python -m experiments.bench [learner|env ...]   (default: all)
+"""
+
+import importlib
+import sys
+
+SUITES = {
+    "env": "experiments.bench_env",
+    "learner": "experiments.bench_learner",
+}
+
+
+def main(argv: list[str]) -> None:
+    names = argv or list(SUITES)
+    unknown = [n for n in names if n not in SUITES]
+    if unknown:
+        sys.exit(f"unknown benchmark {unknown}; choose from {sorted(SUITES)}")
+    for name in names:
+        print(f"\n=== bench: {name} ===", flush=True)
+        importlib.import_module(SUITES[name]).main()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
