@@ -1,0 +1,179 @@
+"""Host-side NumPy replay for S seeds at once, with n-step sampling.
+
+Layout: one ring of `capacity` slots per seed, stacked as `[S, capacity, ...]`.
+Slot `i` holds a frame, and, when `valid[s, i]`, the transition that leaves it
+(action, reward, guidance, terminated, truncated); its next state is the frame in
+slot `i + 1`. Every frame is stored once: an episode of T steps takes T + 1
+slots (the last frame has no outgoing transition), and gymnasium's autoreset
+dummy step is never stored because the actor resets explicitly.
+
+The slot at the write head is the newest frame and is never valid, so an
+n-step window that reaches it stops there and bootstraps from that frame (a
+shorter, still correct, return); windows never run into older data.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sgrl.learner import Batch
+
+_TRANSITION_FIELDS = ("action", "reward", "guidance", "terminated", "truncated")
+
+
+class Replay:
+    """A ring buffer per seed. All methods take or return arrays with a leading `[S]`.
+
+    Args:
+      num_seeds: S.
+      capacity: slots per seed (frames, and so transitions, since each frame is stored once).
+      obs_shape: shape of one observation, e.g. (80, 80, 1).
+      n_step: length of the sampled return windows.
+      seeds: one integer per seed; sampling uses `np.random.default_rng` per seed, so the
+        batches of seed i do not depend on how many other seeds run beside it.
+    """
+
+    def __init__(self, num_seeds: int, capacity: int, obs_shape: tuple[int, ...],
+                 n_step: int, seeds: list[int]):
+        if capacity <= n_step + 1:
+            raise ValueError(f"replay capacity {capacity} must exceed n_step + 1 = {n_step + 1}")
+        if len(seeds) != num_seeds:
+            raise ValueError(f"need one sampling seed per seed: got {len(seeds)} for {num_seeds}")
+        S, C = num_seeds, capacity
+        self.num_seeds, self.capacity, self.n_step = S, C, n_step
+        self.frames = np.zeros((S, C, *obs_shape), np.uint8)
+        self.action = np.zeros((S, C), np.int32)
+        self.reward = np.zeros((S, C), np.float32)
+        self.guidance = np.zeros((S, C), np.float32)
+        self.terminated = np.zeros((S, C), bool)
+        self.truncated = np.zeros((S, C), bool)
+        self.valid = np.zeros((S, C), bool)
+        self.head = np.zeros(S, np.int64)  # slot of each seed's newest frame
+        self.started = np.zeros(S, bool)
+        self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), 0x5E1A7]))
+                     for s in seeds]
+        self._seed_index = np.arange(S)
+
+    # ------------------------------------------------------------------ writing
+    def bytes_per_seed(self) -> int:
+        """Bytes the buffer holds for one seed."""
+        arrays = (self.frames, self.action, self.reward, self.guidance,
+                  self.terminated, self.truncated, self.valid)
+        return sum(a.nbytes for a in arrays) // self.num_seeds
+
+    def start(self, obs: np.ndarray, which: np.ndarray | None = None) -> None:
+        """Stores the first frame of a new episode for the seeds in `which` (default: all).
+
+        Args:
+          obs: u8[S, *obs_shape]; only the rows in `which` are read.
+          which: bool[S] or None.
+        """
+        which = np.ones(self.num_seeds, bool) if which is None else np.asarray(which, bool)
+        s = self._seed_index[which]
+        # A seed that already holds frames moves to a fresh slot; the frame it leaves
+        # (the previous episode's last state) keeps valid=False.
+        self.head[s] = np.where(self.started[s], (self.head[s] + 1) % self.capacity, self.head[s])
+        self._write_frame(s, obs[s])
+        self.started[s] = True
+
+    def add(self, action, reward, guidance, terminated, truncated, next_obs) -> None:
+        """Appends one transition per seed, leaving each seed's current frame.
+
+        Args:
+          action: i32[S]; reward, guidance: f32[S]; terminated, truncated: bool[S];
+          next_obs: u8[S, *obs_shape], the state the transition arrives in.
+        """
+        if not self.started.all():
+            raise RuntimeError("Replay.add before Replay.start: store each episode's first frame")
+        s, h = self._seed_index, self.head
+        for name, value in zip(_TRANSITION_FIELDS,
+                               (action, reward, guidance, terminated, truncated), strict=True):
+            getattr(self, name)[s, h] = value
+        self.valid[s, h] = True
+        self.head = (h + 1) % self.capacity
+        self._write_frame(s, next_obs)
+
+    def set_guidance(self, guidance: np.ndarray, which: np.ndarray, back: int = 1) -> None:
+        """Overwrites the guidance reward of the transition `back` slots behind the head.
+
+        The actor knows r^i of a transition only once it has encoded the state the
+        transition arrived in, which happens after `add`.
+        """
+        s = self._seed_index[np.asarray(which, bool)]
+        self.guidance[s, (self.head[s] - back) % self.capacity] = guidance[s]
+
+    def _write_frame(self, s: np.ndarray, obs: np.ndarray) -> None:
+        h = self.head[s]
+        self.frames[s, h] = obs
+        self.valid[s, h] = False  # the newest frame has no outgoing transition yet
+
+    # ----------------------------------------------------------------- sampling
+    def size(self) -> np.ndarray:
+        """i64[S]: the number of sampleable transitions per seed."""
+        return self.valid.sum(axis=1)
+
+    def sample(self, batch_size: int) -> Batch:
+        """Draws `batch_size` n-step windows per seed, uniformly over valid slots.
+
+        Returns:
+          A `Batch` of NumPy arrays with leading `[S, B]`.
+        """
+        sizes = self.size()
+        if (sizes < 1).any():
+            raise ValueError(f"cannot sample: transitions per seed {sizes.tolist()}")
+        idx = np.stack([rng.choice(np.flatnonzero(v), batch_size)
+                        for rng, v in zip(self.rngs, self.valid, strict=True)])  # [S, B]
+        return self.gather(idx)
+
+    def gather(self, idx: np.ndarray) -> Batch:
+        """Builds the n-step windows that start at slots `idx` i64[S, B]."""
+        n, C = self.n_step, self.capacity
+        s = self._seed_index[:, None, None]
+        window = (idx[..., None] + np.arange(n)) % C  # [S, B, n]
+        term = self.terminated[s, window]
+        trunc = self.truncated[s, window]
+        ended = term | trunc
+        # Step k is in the window while its slot holds a transition (the write head holds
+        # none) and no earlier step ended the episode.
+        cont = self.valid[s, window]
+        cont[..., 1:] &= ~ended[..., :-1]
+        live = np.cumprod(cont, axis=-1, dtype=bool)  # [S, B, n]
+        last = live.sum(-1) - 1  # [S, B]; >= 0 because sampled slots are valid
+        # A window stopped by the head, not by an end, bootstraps from the head's frame:
+        # mark it as a truncation so the loss discounts by the steps actually taken.
+        at_last = np.arange(n) == last[..., None]
+        cut = at_last & ~ended & (last < n - 1)[..., None]
+        s2 = self._seed_index[:, None]
+        f32 = np.float32
+        return Batch(
+            obs=self.frames[s2, idx],
+            action=self.action[s2, idx],
+            obs_tp1=self.frames[s2, (idx + 1) % C],
+            rewards=np.where(live, self.reward[s, window], 0).astype(f32),
+            guidance=np.where(live, self.guidance[s, window], 0).astype(f32),
+            terminated=(term & live).astype(f32),
+            truncated=((trunc | cut) & live).astype(f32),
+            obs_tpn=self.frames[s2, (idx + last + 1) % C],
+        )
+
+    # ------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """Arrays for the checkpoint (RNG states go in `rng_states`, as JSON)."""
+        names = ("frames", "valid", "head", "started", *_TRANSITION_FIELDS)
+        return {name: getattr(self, name) for name in names}
+
+    def rng_states(self) -> list[dict]:
+        return [rng.bit_generator.state for rng in self.rngs]
+
+    def load_state_dict(self, arrays: dict[str, Any], rng_states: list[dict]) -> None:
+        for name, value in arrays.items():
+            current = getattr(self, name)
+            value = np.asarray(value)
+            if value.shape != current.shape:
+                raise ValueError(f"replay checkpoint field {name!r} has shape {value.shape}, "
+                                 f"this run expects {current.shape}")
+            current[...] = value
+        for rng, state in zip(self.rngs, rng_states, strict=True):
+            rng.bit_generator.state = state
