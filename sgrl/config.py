@@ -1,0 +1,180 @@
+"""Run configuration: one frozen dataclass, three presets, task defaults filled by `resolve`.
+
+Fields left `None` take the task's value from the paper's protocol (DESIGN.md,
+"Protocol"); `resolve` fills them so that `config.json` records every number a
+run used. Command-line overrides come from tyro (`python -m sgrl.train cpu --task
+corridor --seeds 5`); see `experiments/exp.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+AGENTS = ("ours", "dqn", "lfd", "ours-no-guidance", "ours-half-data")
+PRESETS = ("paper", "cpu", "smoke")
+
+# The paper's per-task learning rates and the choices DESIGN.md fills in where it is silent.
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "basic": dict(lr=1e-3, target_period=300, replay_capacity=10_000),
+    "corridor": dict(lr=5e-4, target_period=1000, replay_capacity=30_000),
+    "defend_center": dict(lr=1e-3, target_period=1000, replay_capacity=10_000),
+    "health": dict(lr=5e-4, target_period=1000, replay_capacity=10_000),
+    "predict_position": dict(lr=3e-4, target_period=1000, replay_capacity=10_000),
+}
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """One training run (all seeds of it)."""
+
+    preset: str = "paper"
+    """Which preset this config started from (paper, cpu, smoke); recorded, not read."""
+    task: str = "basic"
+    """basic, corridor, defend_center, health or predict_position (paper names work too)."""
+    profile: str = "paper"
+    """Environment settings: `paper` (gym-doom 2017) or `vizdoom` (stock scenario files)."""
+    agent: str = "ours"
+    """ours, dqn, lfd, ours-no-guidance (beta = 0) or ours-half-data (50% of pairs dropped)."""
+    seeds: int = 1
+    """Number of independent runs trained together (a leading [S] axis everywhere)."""
+    seed: int = 0
+    """Seed i of the sweep is the run with seed `seed + i`, whatever `seeds` is."""
+    epochs: int = 700
+    """Epochs to train."""
+    steps_per_epoch: int = 200
+    """Environment steps per epoch (per seed)."""
+    update_every: int = 1
+    """Environment steps per update (1: one update per step, the paper's protocol)."""
+    batch_size: int = 64
+    """Transitions per update and seed."""
+    lr: float | None = None
+    """Adam learning rate (None: the task's, from the paper)."""
+    gamma: float = 0.99
+    """Discount."""
+    n_step: int = 5
+    """Steps in the bootstrapped return."""
+    beta: float = 0.5
+    """Weight of the guidance reward in the n-step return."""
+    target_period: int | None = None
+    """Updates between target-network syncs (None: 300 for basic, else 1000)."""
+    replay_capacity: int | None = None
+    """Transitions kept per seed (None: 30k for corridor, else 10k)."""
+    eps_start: float = 1.0
+    """Exploration rate of the first epoch."""
+    eps_decay: float = 0.95
+    """Multiplier of the exploration rate per epoch."""
+    eps_min: float = 0.05
+    """Floor of the exploration rate."""
+    eval_episodes: int = 10
+    """Evaluation episodes per seed at the end of each epoch."""
+    eval_epsilon: float = 0.05
+    """Exploration rate during evaluation."""
+    memory_refresh: int = 0
+    """Updates between re-encodings of the expert memory (0: once per epoch; 1: exact)."""
+    memory_keep: float = 1.0
+    """Fraction of expert pairs kept (ours-half-data sets 0.5)."""
+    top_k: int = 5
+    """Sub-goal extractor: nearest expert pairs used."""
+    expert: str = ""
+    """Expert dataset file ('' means data/experts/<task>-<profile>-scripted.npz)."""
+    timeout: int | None = None
+    """Override of the task's episode timeout in tics (None: the task's)."""
+    checkpoint_every: int = 1
+    """Epochs between checkpoints."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk."""
+    run_dir: str = ""
+    """Run directory ('' means runs/<task>-<agent>-<preset>); the same command resumes it."""
+    nan_policy: str = "stop"
+    """What a non-finite loss or parameter does: `stop` the run, or `skip` the update."""
+    plot: bool = True
+    """Refresh curves.png at each epoch's end."""
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+
+def preset(name: str) -> Config:
+    """The named preset (see README, "Presets")."""
+    if name == "paper":
+        return Config(preset="paper")
+    if name == "cpu":
+        # Chosen by measurement on 2 cores (README, "The cpu preset").
+        return Config(preset="cpu", epochs=40, eps_decay=0.9, eval_episodes=5)
+    if name == "smoke":
+        return Config(preset="smoke", epochs=2, steps_per_epoch=24, batch_size=8,
+                      replay_capacity=256, target_period=10, eval_episodes=1, timeout=60,
+                      plot=True)
+    raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+
+
+def resolve(cfg: Config) -> Config:
+    """Fills the task defaults and checks every field; raises ConfigError naming the fix."""
+    from sgrl.tasks import get_task  # pure data; imported here to keep config light
+
+    try:
+        task = get_task(cfg.task, cfg.profile)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if cfg.agent not in AGENTS:
+        raise ConfigError(f"unknown agent {cfg.agent!r}; choose one of {', '.join(AGENTS)}")
+    defaults = TASK_DEFAULTS[task.name]
+    filled = {k: (defaults[k] if getattr(cfg, k) is None else getattr(cfg, k))
+              for k in defaults}
+    if cfg.agent == "ours-no-guidance":
+        filled["beta"] = 0.0
+    if cfg.agent == "ours-half-data":
+        filled["memory_keep"] = 0.5
+    run_dir = cfg.run_dir or f"runs/{task.name}-{cfg.agent}-{cfg.preset}"
+    expert = cfg.expert or f"data/experts/{task.name}-{cfg.profile}-scripted.npz"
+    out = dataclasses.replace(cfg, task=task.name, run_dir=run_dir, expert=expert, **filled)
+    _check(out)
+    return out
+
+
+def learner_agent(agent: str) -> str:
+    """The learner behind an agent name: the variants of `ours` share its update."""
+    return "ours" if agent.startswith("ours") else agent
+
+
+def _check(cfg: Config) -> None:
+    rules = [
+        (cfg.seeds >= 1, "seeds", "must be >= 1"),
+        (cfg.epochs >= 1, "epochs", "must be >= 1"),
+        (cfg.steps_per_epoch >= 1, "steps_per_epoch", "must be >= 1"),
+        (cfg.update_every >= 1, "update_every", "must be >= 1"),
+        (cfg.batch_size >= 1, "batch_size", "must be >= 1"),
+        (cfg.lr is not None and cfg.lr > 0, "lr", "must be > 0"),
+        (0 <= cfg.gamma <= 1, "gamma", "must lie in [0, 1]"),
+        (cfg.n_step >= 1, "n_step", "must be >= 1"),
+        (cfg.beta >= 0, "beta", "must be >= 0"),
+        (cfg.target_period is not None and cfg.target_period >= 1, "target_period",
+         "must be >= 1"),
+        (cfg.replay_capacity is not None and cfg.replay_capacity > cfg.n_step + 1,
+         "replay_capacity", f"must exceed n_step + 1 = {cfg.n_step + 1}"),
+        (cfg.replay_capacity is not None and cfg.batch_size <= cfg.replay_capacity,
+         "batch_size", f"must not exceed replay_capacity ({cfg.replay_capacity})"),
+        (0 <= cfg.eps_min <= cfg.eps_start <= 1, "eps_start/eps_min",
+         "need 0 <= eps_min <= eps_start <= 1"),
+        (0 < cfg.eps_decay <= 1, "eps_decay", "must lie in (0, 1]"),
+        (cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1"),
+        (0 <= cfg.eval_epsilon <= 1, "eval_epsilon", "must lie in [0, 1]"),
+        (cfg.memory_refresh >= 0, "memory_refresh", "must be >= 0 (0: once per epoch)"),
+        (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),
+        (cfg.top_k >= 1, "top_k", "must be >= 1"),
+        (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),
+        (cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1"),
+        (cfg.keep_checkpoints >= 2, "keep_checkpoints",
+         "must be >= 2 (a corrupted latest checkpoint falls back to the one before)"),
+        (cfg.nan_policy in ("stop", "skip"), "nan_policy", "must be 'stop' or 'skip'"),
+    ]
+    bad = [f"--{name.replace('_', '-')} {why}" for ok, name, why in rules if not ok]
+    if bad:
+        raise ConfigError("invalid configuration: " + "; ".join(bad))
