@@ -1,0 +1,295 @@
+"""The learner as pure functions: ``init``, ``make_update``, ``make_act`` for ours / dqn / lfd.
+
+Seeds are a vmap away (every leaf of ``TrainState`` gets a leading ``[S]``)::
+
+    state = jax.vmap(functools.partial(init, cfg=cfg))(jax.random.split(key, S))
+    update = jax.jit(jax.vmap(make_update(cfg), in_axes=(0, 0, seed_axes(memory))),
+                     donate_argnums=0)
+
+``cfg`` is static and hashable; everything that may differ between seeds (learning
+rate, γ, β, the target period, the TPG weight) is traced state: the learning rate
+lives in ``opt_state.hyperparams`` (``optax.inject_hyperparams``), the rest in
+``TrainState.hparams``.
+
+Gradient routing (the method, not an optimization):
+
+* TD loss → encoder φ and the Q head. g enters Q through ``stop_gradient``.
+* TPG loss → extractor (W^k, W^v) only. φ(s_t) enters the extractor through
+  ``stop_gradient``; the realized direction and the return are constants.
+* The memory cache, the target network and φ(s_{t+1}) carry no gradient.
+"""
+
+import dataclasses
+from functools import partial
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from sgrl import losses, subgoals
+from sgrl.networks import DQNHead, Encoder, FactorizedQ, PolicyHead
+from sgrl.subgoals import Memory
+
+AGENTS = ("ours", "dqn", "lfd")
+METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
+           "g_norm", "g_zero_frac", "grad_norm")
+"""Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
+
+sg = jax.lax.stop_gradient
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Static settings of the learner (hashable: safe to close over in jit)."""
+
+    agent: str = "ours"
+    """"ours" (sub-goals + factorized Q + TPG), "dqn" (same φ, Q = Wφ + b) or "lfd" (BC)."""
+    num_actions: int = 4
+    """A, including the no-op."""
+    lr: float = 1e-3
+    """Adam learning rate (initial value; traced in opt_state, may differ per seed)."""
+    gamma: float = 0.99
+    """Discount γ (initial value of hparams["gamma"])."""
+    n_step: int = 5
+    """n of the n-step target; the Batch windows have this length."""
+    beta: float = 0.5
+    """Weight β of the guidance reward inside the n-step sum (hparams["beta"])."""
+    target_period: int = 1000
+    """The target network copies the online one every this many updates."""
+    hidden: int = 64
+    """H, the width of φ."""
+    key_dim: int = 16
+    """K, the dimension of keys k_i = W^k φ(ŝ_i)."""
+    value_dim: int = 8
+    """V, the dimension of values and sub-goals."""
+    top_k: int = 5
+    """How many memory pairs the softmax attends to."""
+    tpg_weight: float = 1.0
+    """Weight of the TPG loss (hparams["tpg_weight"]); it only reaches W^k, W^v anyway."""
+    tpg_baseline: bool = False
+    """Use R_t − max_a Q(s_t, a) (an advantage) instead of R_t in the TPG loss."""
+    huber_delta: float | None = 1.0
+    """Huber δ of the TD loss; None gives the squared loss."""
+    eps: float = subgoals.EPS
+    """Norms below this count as zero (g = 0, cos = 0)."""
+    encoder_impl: str = "patches"
+    """Encoder formulation in update: "patches" (matmuls, fast under seed-vmap) or "conv"."""
+    act_impl: str = "patches"
+    """Encoder formulation in act and refresh."""
+
+
+class Batch(NamedTuple):
+    """A replay batch; every field has a leading [B] ([S, B] under the seed vmap).
+
+    For ``lfd`` only ``obs`` and ``action`` are read (expert (s, a) pairs).
+    """
+
+    obs: jax.Array  # u8[B, h, w, 1]  s_t
+    action: jax.Array  # i32[B]  a_t
+    obs_tp1: jax.Array  # u8[B, h, w, 1]  s_{t+1}, for the TPG direction
+    rewards: jax.Array  # f32[B, n]  task rewards r_{t+1..t+n}
+    guidance: jax.Array  # f32[B, n]  guidance rewards stored at collection
+    terminated: jax.Array  # f32[B, n]
+    truncated: jax.Array  # f32[B, n]
+    obs_tpn: jax.Array  # u8[B, h, w, 1]  s_{t+m}, m = n or the first end
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything that changes during training; a pytree (leading [S] under seeds)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+    step: jax.Array  # i32[]
+    key: jax.Array  # reserved for stochastic losses; update does not consume it
+    hparams: dict  # traced per-seed scalars: gamma, beta, target_period, tpg_weight
+
+
+def encoder(cfg: LearnerConfig, impl: str | None = None) -> Encoder:
+    """The φ module of ``cfg`` (``impl`` overrides ``cfg.encoder_impl``)."""
+    return Encoder(hidden=cfg.hidden, impl=impl or cfg.encoder_impl)
+
+
+def _head(cfg: LearnerConfig):
+    if cfg.agent == "ours":
+        return FactorizedQ(cfg.num_actions, cfg.value_dim)
+    if cfg.agent == "dqn":
+        return DQNHead(cfg.num_actions)
+    if cfg.agent == "lfd":
+        return PolicyHead(cfg.num_actions)
+    raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
+
+
+def optimizer(cfg: LearnerConfig) -> optax.GradientTransformation:
+    """Adam with the learning rate as a traced hyperparameter."""
+    return optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr)
+
+
+def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainState:
+    """Fresh parameters, target copy, optimizer state and hparams from one key.
+
+    Args:
+      key: a typed key (``jax.random.key``); vmap over split keys for seeds.
+      cfg: the learner config.
+      obs_shape: (h, w, 1) of one observation.
+
+    Returns:
+      A TrainState; params are {"encoder", "q"} (dqn), plus "extractor" (ours),
+      or {"encoder", "policy"} (lfd).
+    """
+    key, k_enc, k_head, k_ext = jax.random.split(key, 4)
+    params = {"encoder": encoder(cfg).init(k_enc, jnp.zeros((1, *obs_shape), jnp.uint8))}
+    phi = jnp.zeros((1, cfg.hidden))
+    head = _head(cfg)
+    if cfg.agent == "ours":
+        params["q"] = head.init(k_head, phi, jnp.zeros((1, cfg.value_dim)))
+        params["extractor"] = subgoals.init_extractor(
+            k_ext, cfg.hidden, cfg.key_dim, cfg.value_dim)
+    else:
+        params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
+    hparams = {
+        "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
+        "target_period": jnp.int32(cfg.target_period),
+        "tpg_weight": jnp.float32(cfg.tpg_weight),
+    }
+    return TrainState(params=params, target_params=jax.tree.map(jnp.copy, params),
+                      opt_state=optimizer(cfg).init(params), step=jnp.int32(0),
+                      key=key, hparams=hparams)
+
+
+def _targets(cfg, hp, batch, q_tpn, beta):
+    fn = jax.vmap(losses.n_step_target, in_axes=(0, 0, 0, 0, 0, None, None))
+    return fn(batch.rewards, batch.guidance, batch.terminated, batch.truncated,
+              q_tpn, hp["gamma"], beta)  # [B]
+
+
+def _metrics(**kw) -> dict:
+    return {k: jnp.asarray(kw.get(k, 0.0), jnp.float32) for k in METRICS}
+
+
+def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
+    enc, head, tp, hp = encoder(cfg), _head(cfg), state.target_params, state.hparams
+    extract = jax.vmap(partial(subgoals.extract, k=cfg.top_k, eps=cfg.eps), (None, 0, None))
+    phi_t = enc.apply(params["encoder"], batch.obs)  # [B, H]
+    phi_tp1 = sg(enc.apply(params["encoder"], batch.obs_tp1))  # TPG direction only
+    phi_tpn = sg(enc.apply(tp["encoder"], batch.obs_tpn))  # target network
+    # TPG → extractor only: φ(s_t) is a constant for the extractor.
+    g_t, aux = extract(params["extractor"], sg(phi_t), memory)  # [B, V]
+    g_tpn, _ = extract(tp["extractor"], phi_tpn, memory)
+    # TD → encoder + Q head only: g is a constant for Q.
+    q_t = head.apply(params["q"], phi_t, sg(g_t))  # [B, A]
+    q_tpn = head.apply(tp["q"], phi_tpn, g_tpn)
+    target = _targets(cfg, hp, batch, q_tpn, hp["beta"])
+    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
+    # R_t: the n-step return of the task reward alone, bootstrapped like the target.
+    ret = _targets(cfg, hp, batch, q_tpn, 0.0)
+    if cfg.tpg_baseline:
+        ret = ret - sg(jnp.max(q_t, axis=-1))
+    d_t = sg((phi_t - phi_tp1) @ params["extractor"]["w_v"])  # realized direction, fixed
+    tpg = jax.vmap(losses.tpg_loss, (0, 0, 0, None))(d_t, g_t, ret, cfg.eps)
+    loss = jnp.mean(td) + hp["tpg_weight"] * jnp.mean(tpg)
+    return loss, _metrics(loss=loss, td_loss=jnp.mean(td), tpg_loss=jnp.mean(tpg),
+                          q_mean=jnp.mean(q_t), target_mean=jnp.mean(target),
+                          g_norm=jnp.mean(aux["g_norm"]),
+                          g_zero_frac=jnp.mean(aux["g_norm"] == 0.0))
+
+
+def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
+    del memory
+    enc, head, tp = encoder(cfg), _head(cfg), state.target_params
+    q_t = head.apply(params["q"], enc.apply(params["encoder"], batch.obs))  # [B, A]
+    q_tpn = head.apply(tp["q"], enc.apply(tp["encoder"], batch.obs_tpn))
+    target = _targets(cfg, state.hparams, batch, q_tpn, 0.0)  # no guidance for DQN
+    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
+    loss = jnp.mean(td)
+    return loss, _metrics(loss=loss, td_loss=loss, q_mean=jnp.mean(q_t),
+                          target_mean=jnp.mean(target))
+
+
+def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
+    del state, memory
+    logits = _head(cfg).apply(params["policy"], encoder(cfg).apply(params["encoder"], batch.obs))
+    loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
+    return loss, _metrics(loss=loss, bc_loss=loss)
+
+
+_LOSSES = {"ours": _ours_loss, "dqn": _dqn_loss, "lfd": _lfd_loss}
+
+
+def make_update(cfg: LearnerConfig):
+    """Returns the pure, un-jitted ``update(state, batch, memory) -> (state, metrics)``.
+
+    ``memory`` is a single-seed ``Memory`` (ignored by dqn and lfd; pass None there).
+    ``metrics`` holds the scalars named in ``METRICS``. The target network is synced
+    inside the function with ``optax.periodic_update`` (a traced period).
+    """
+    if cfg.agent not in AGENTS:
+        raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
+    loss_fn, tx = _LOSSES[cfg.agent], optimizer(cfg)
+
+    def update(state: TrainState, batch: Batch, memory: Memory | None = None):
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, state, batch, memory, cfg)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        step = state.step + 1
+        target = optax.periodic_update(params, state.target_params, step,
+                                       state.hparams["target_period"])
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return state.replace(params=params, target_params=target, opt_state=opt_state,
+                             step=step), metrics
+
+    return update
+
+
+def make_act(cfg: LearnerConfig):
+    """Returns ``act(params, memory, obs u8[h,w,1], key, epsilon) -> (action i32[], aux)``.
+
+    ε-greedy on Q (ours, dqn) or on the policy's logits (lfd). ``aux`` has "phi"
+    f32[H], "g" f32[V] (zeros for dqn/lfd) and "q" f32[A], so the actor can
+    compute the guidance reward without another encoding.
+    """
+    enc, head = encoder(cfg, cfg.act_impl), _head(cfg)
+
+    def act(params, memory: Memory | None, obs: jax.Array, key: jax.Array, epsilon):
+        phi = enc.apply(params["encoder"], obs[None])[0]  # [H]
+        g = jnp.zeros((cfg.value_dim,), jnp.float32)
+        if cfg.agent == "ours":
+            g, _ = subgoals.extract(params["extractor"], phi, memory, cfg.top_k, cfg.eps)
+            q = head.apply(params["q"], phi[None], g[None])[0]
+        else:
+            q = head.apply(params["q" if cfg.agent == "dqn" else "policy"], phi[None])[0]
+        k_explore, k_action = jax.random.split(key)
+        explore = jax.random.uniform(k_explore) < epsilon
+        random_action = jax.random.randint(k_action, (), 0, cfg.num_actions)
+        action = jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32)
+        return action, {"phi": phi, "g": g, "q": q}
+
+    return act
+
+
+def make_refresh(cfg: LearnerConfig, chunk_size: int = 256):
+    """Returns ``refresh(params, memory) -> memory`` re-encoding the cache with params' φ."""
+    enc = encoder(cfg, cfg.act_impl)
+    return partial(_refresh, enc=enc, chunk_size=chunk_size)
+
+
+def _refresh(params, memory: Memory, enc: Encoder, chunk_size: int) -> Memory:
+    return subgoals.refresh(params["encoder"], memory, encoder=enc, chunk_size=chunk_size)
+
+
+def guidance_reward(params, phi_tm1: jax.Array, phi_t: jax.Array, g_tm1: jax.Array,
+                    eps: float = subgoals.EPS) -> jax.Array:
+    """The actor's r^i_t = cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})), f32[].
+
+    Args:
+      params: TrainState.params; without an extractor (dqn, lfd) the reward is 0.
+      phi_tm1, phi_t: f32[H] from ``act``'s aux at t−1 and t.
+      g_tm1: f32[V] from ``act``'s aux at t−1.
+    """
+    if "extractor" not in params:
+        return jnp.zeros((), jnp.float32)
+    d_t = (phi_tm1 - phi_t) @ params["extractor"]["w_v"]
+    return losses.guidance_reward(d_t, g_tm1, eps)

@@ -1,0 +1,139 @@
+"""Per-example losses and targets in the rlax manner; callers add the batch axis with vmap.
+
+Each function handles one transition. Names follow rlax: ``_tm1`` is the state
+where the action was taken, ``_t`` what came after it. Which parameters a loss
+trains is decided by the ``stop_gradient`` calls here and in ``sgrl.learner``:
+
+* ``td_loss`` trains whatever produced ``q_tm1`` (the encoder and the Q head);
+  its target is a constant.
+* ``tpg_loss`` trains whatever produced ``g_tm1`` (the extractor W^k, W^v); the
+  realized direction and the return are constants (as in FeUdal).
+* ``bc_loss`` trains whatever produced ``logits_tm1`` (encoder + policy head).
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from sgrl.subgoals import EPS, safe_normalize
+
+
+def cosine(x: jax.Array, y: jax.Array, eps: float = EPS) -> jax.Array:
+    """cos(x, y), and 0 when either norm is below ``eps`` (finite value and gradient).
+
+    Args:
+      x, y: f32[V].
+
+    Returns:
+      f32[].
+    """
+    chex.assert_rank([x, y], 1)
+    return jnp.dot(safe_normalize(x, eps)[0], safe_normalize(y, eps)[0])
+
+
+def guidance_reward(d_t: jax.Array, g_tm1: jax.Array, eps: float = EPS) -> jax.Array:
+    """r^i_t = cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})).
+
+    Args:
+      d_t: f32[V], the realized direction W^v(φ(s_{t−1}) − φ(s_t)).
+      g_tm1: f32[V], the sub-goal chosen at s_{t−1}.
+      eps: norms below this give a reward of 0.
+
+    Returns:
+      f32[] in [−1, 1].
+    """
+    chex.assert_rank([d_t, g_tm1], 1)
+    chex.assert_type([d_t, g_tm1], float)
+    return cosine(d_t, g_tm1, eps)
+
+
+def n_step_target(r_t: jax.Array, guidance_t: jax.Array, terminated_t: jax.Array,
+                  truncated_t: jax.Array, q_tpn: jax.Array, gamma: jax.Array,
+                  beta: jax.Array) -> jax.Array:
+    """R^(n) = Σ_{k<m} γ^k (r_k + β r^i_k) + γ^m max_b Q(s_{t+m}, b) [not after termination].
+
+    The window is cut at its first end: m is n, or the index of the first
+    terminated/truncated step plus one; steps after it are ignored whatever they
+    hold. The bootstrap is dropped if the window ended by termination and kept
+    on truncation (a timeout is not a terminal state).
+
+    Args:
+      r_t: f32[n] task rewards r_{t+1..t+n}.
+      guidance_t: f32[n] guidance rewards of the same steps.
+      terminated_t: f32[n], 1 where the episode terminated at that step.
+      truncated_t: f32[n], 1 where the episode was truncated at that step.
+      q_tpn: f32[A], Q(s_{t+m}, ·) from the target network.
+      gamma: f32[] discount; beta: f32[] weight of the guidance reward.
+
+    Returns:
+      f32[], the target, with no gradient.
+    """
+    chex.assert_rank([r_t, guidance_t, terminated_t, truncated_t, q_tpn], 1)
+    chex.assert_equal_shape([r_t, guidance_t, terminated_t, truncated_t])
+    ends = jnp.maximum(terminated_t, truncated_t)
+    # alive_k = 1 until (and including) the first end of the window.
+    alive = jnp.cumprod(jnp.concatenate([jnp.ones((1,)), 1.0 - ends[:-1]]))
+    steps = jnp.arange(r_t.shape[0], dtype=r_t.dtype)
+    discounted = jnp.sum(alive * gamma**steps * (r_t + beta * guidance_t))
+    m = jnp.sum(alive)
+    bootstrap = (1.0 - jnp.sum(alive * terminated_t)) * gamma**m * jnp.max(q_tpn)
+    return jax.lax.stop_gradient(discounted + bootstrap)
+
+
+def td_loss(q_tm1: jax.Array, a_tm1: jax.Array, target_tm1: jax.Array,
+            huber_delta: float | None = 1.0) -> jax.Array:
+    """Huber (or, with ``huber_delta=None``, ½ squared) TD error of one transition.
+
+    Args:
+      q_tm1: f32[A], Q(s_t, ·) of the online network (trains encoder + Q head).
+      a_tm1: i32[], the action taken.
+      target_tm1: f32[], the n-step target (treated as a constant).
+      huber_delta: quadratic-to-linear point; ``None`` gives ½ δ².
+
+    Returns:
+      f32[].
+    """
+    chex.assert_rank([q_tm1, a_tm1, target_tm1], [1, 0, 0])
+    chex.assert_type([q_tm1, a_tm1, target_tm1], [float, int, float])
+    err = jax.lax.stop_gradient(target_tm1) - q_tm1[a_tm1]
+    if huber_delta is None:
+        return 0.5 * jnp.square(err)
+    abs_err = jnp.abs(err)
+    quad = jnp.minimum(abs_err, huber_delta)
+    return 0.5 * jnp.square(quad) + huber_delta * (abs_err - quad)
+
+
+def tpg_loss(d_t: jax.Array, g_tm1: jax.Array, return_tm1: jax.Array,
+             eps: float = EPS) -> jax.Array:
+    """Transition policy gradient: −cos(d_t, g(s_t)) · R_t, descended.
+
+    Its gradient is −∇_g cos(W^v(φ(s_t) − φ(s_{t+1})), g(s_t)) · R_t: only the
+    sub-goal moves. The realized direction ``d_t`` and the return are fixed
+    targets (stop-gradient), as in FeUdal networks.
+
+    Args:
+      d_t: f32[V], W^v(φ(s_t) − φ(s_{t+1})) (made a constant here).
+      g_tm1: f32[V], g(s_t) (trains the extractor).
+      return_tm1: f32[], R_t, the task return (or advantage) of the transition.
+
+    Returns:
+      f32[].
+    """
+    chex.assert_rank([d_t, g_tm1, return_tm1], [1, 1, 0])
+    d_t = jax.lax.stop_gradient(d_t)
+    return -cosine(d_t, g_tm1, eps) * jax.lax.stop_gradient(return_tm1)
+
+
+def bc_loss(logits_tm1: jax.Array, a_tm1: jax.Array) -> jax.Array:
+    """Cross-entropy of the softmax policy on a demonstrated (or self-taught) action.
+
+    Args:
+      logits_tm1: f32[A].
+      a_tm1: i32[].
+
+    Returns:
+      f32[], −log μ(a_tm1 | s).
+    """
+    chex.assert_rank([logits_tm1, a_tm1], [1, 0])
+    chex.assert_type([logits_tm1, a_tm1], [float, int])
+    return -jax.nn.log_softmax(logits_tm1)[a_tm1]

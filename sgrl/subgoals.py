@@ -1,0 +1,179 @@
+"""Expert memory and exact top-k sub-goal extraction (pure; no side effects).
+
+The memory holds the expert frames once (uint8) and the pairs (ŝ_i, ŝ'_i) as
+index pairs into them, a validity mask (dropping pairs is a mask, never a new
+shape, so nothing recompiles) and a cache of φ over the frames, computed with
+the encoder parameters of the last ``refresh``. Keys and values are computed
+from the cache on every call, so they are differentiable in W^k and W^v and
+the top-k is exact over the whole memory with the current W^k:
+
+    k_i = W^k φ(ŝ_i)                         K = 16
+    v_i = W^v (φ(ŝ_i) − φ(ŝ'_i))             V = 8
+    α   = softmax over the top-k of ⟨W^k φ(s), k_i⟩   (exact ``lax.top_k``)
+    ĝ   = ReLU(Σ α_i v_i),  g = ĝ/‖ĝ‖, and g = 0 when ‖ĝ‖ < ε.
+
+The cache is data: no gradient flows into the encoder through it.
+"""
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgrl.networks import Encoder
+
+EPS = 1e-6
+"""Norms below this count as zero: g = 0 and cosines = 0 (never NaN)."""
+
+
+@flax.struct.dataclass
+class Memory:
+    """The expert memory D = {(ŝ_i, ŝ'_i)}.
+
+    Attributes:
+      frames: u8[F, h, w, 1], every expert frame stored once.
+      pairs: i32[N, 2], (ŝ_i, ŝ'_i) as indices into ``frames``.
+      mask: bool[N] (``[S, N]`` for S seeds), which pairs may be selected.
+      cache: f32[F, H] (``[S, F, H]``), φ of every frame at the last refresh.
+    """
+
+    frames: jax.Array
+    pairs: jax.Array
+    mask: jax.Array
+    cache: jax.Array
+
+
+def make_memory(frames, pairs, mask=None, hidden: int = 64) -> Memory:
+    """Builds a single-seed memory with an all-zero cache (call ``refresh`` next).
+
+    Args:
+      frames: u8[F, h, w, 1] expert frames.
+      pairs: int[N, 2] indices into ``frames``.
+      mask: optional bool[N]; all pairs are valid by default.
+      hidden: H, the encoder width.
+
+    Returns:
+      A ``Memory`` whose cache is f32[F, H] zeros.
+    """
+    frames = np.asarray(frames)
+    pairs = np.asarray(pairs, dtype=np.int32)
+    if frames.dtype != np.uint8 or frames.ndim != 4:
+        raise ValueError(f"frames must be u8[F,h,w,c], got {frames.dtype}{frames.shape}")
+    if pairs.ndim != 2 or pairs.shape[1] != 2:
+        raise ValueError(f"pairs must be [N, 2], got {pairs.shape}")
+    if pairs.size and (pairs.min() < 0 or pairs.max() >= len(frames)):
+        raise ValueError("pairs index outside frames")
+    mask = np.ones(len(pairs), bool) if mask is None else np.asarray(mask, bool)
+    if mask.shape != (len(pairs),):
+        raise ValueError(f"mask must be bool[{len(pairs)}], got {mask.shape}")
+    cache = jnp.zeros((len(frames), hidden), jnp.float32)
+    return Memory(jnp.asarray(frames), jnp.asarray(pairs), jnp.asarray(mask), cache)
+
+
+def seed_axes(memory: Memory) -> Memory:
+    """The ``jax.vmap`` in_axes prefix of a memory whose cache and mask carry ``[S]``."""
+    del memory
+    return Memory(frames=None, pairs=None, mask=0, cache=0)
+
+
+def broadcast_seeds(memory: Memory, num_seeds: int) -> Memory:
+    """Gives a single-seed memory's cache and mask a leading ``[S]`` axis."""
+    tile = lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape))  # noqa: E731
+    return memory.replace(mask=tile(memory.mask), cache=tile(memory.cache))
+
+
+def drop_pairs(memory: Memory, key: jax.Array, rate: float) -> Memory:
+    """Masks out each valid pair with probability ``rate`` (same shapes: no recompile)."""
+    keep = jax.random.uniform(key, memory.mask.shape) >= rate
+    return memory.replace(mask=memory.mask & keep)
+
+
+def init_extractor(key: jax.Array, hidden: int = 64, key_dim: int = 16, value_dim: int = 8):
+    """Extractor parameters {"w_k": f32[H, K], "w_v": f32[H, V]} (LeCun normal)."""
+    k_k, k_v = jax.random.split(key)
+    init = jax.nn.initializers.lecun_normal()
+    return {"w_k": init(k_k, (hidden, key_dim)), "w_v": init(k_v, (hidden, value_dim))}
+
+
+def refresh(encoder_params: Any, memory: Memory, *, encoder: Encoder | None = None,
+            chunk_size: int = 256) -> Memory:
+    """Re-encodes every frame into the cache, ``chunk_size`` frames at a time.
+
+    Args:
+      encoder_params: parameters of ``encoder`` (``{"params": ...}``).
+      memory: a single-seed memory (vmap over seeds with ``in_axes=(0, None)``
+        and ``out_axes=seed_axes(memory)``).
+      encoder: the φ module; ``Encoder()`` by default.
+      chunk_size: frames per chunk (static); bounds the activation memory.
+
+    Returns:
+      The memory with ``cache`` = stop_gradient(φ(frames)), f32[F, H].
+    """
+    encoder = encoder or Encoder(hidden=memory.cache.shape[-1])
+    frames = memory.frames
+    num = frames.shape[0]
+    chunks = -(-num // chunk_size)
+    pad = [(0, chunks * chunk_size - num)] + [(0, 0)] * (frames.ndim - 1)
+    frames = jnp.pad(frames, pad).reshape(chunks, chunk_size, *frames.shape[1:])
+    cache = jax.lax.map(lambda f: encoder.apply(encoder_params, f), frames)
+    cache = cache.reshape(chunks * chunk_size, -1)[:num]  # [F, H]
+    return memory.replace(cache=jax.lax.stop_gradient(cache))
+
+
+def keys(extractor_params: Any, memory: Memory) -> jax.Array:
+    """k_i = W^k φ(ŝ_i) for every pair: f32[N, K]."""
+    phi = jax.lax.stop_gradient(memory.cache)[memory.pairs[:, 0]]  # [N, H]
+    return phi @ extractor_params["w_k"]
+
+
+def values(extractor_params: Any, memory: Memory, idx: jax.Array | None = None) -> jax.Array:
+    """v_i = W^v (φ(ŝ_i) − φ(ŝ'_i)) for the pairs ``idx`` (all by default): f32[len, V]."""
+    pairs = memory.pairs if idx is None else memory.pairs[idx]
+    cache = jax.lax.stop_gradient(memory.cache)
+    return (cache[pairs[:, 0]] - cache[pairs[:, 1]]) @ extractor_params["w_v"]
+
+
+def safe_normalize(x: jax.Array, eps: float = EPS) -> tuple[jax.Array, jax.Array]:
+    """(x/‖x‖, ‖x‖), with x/‖x‖ = 0 when ‖x‖ < eps; finite value and gradient."""
+    sq = jnp.sum(jnp.square(x), axis=-1, keepdims=True)
+    small = sq < eps**2
+    norm = jnp.sqrt(jnp.where(small, 1.0, sq))  # sqrt'(0) is inf: keep it off the tape
+    return jnp.where(small, 0.0, x / norm), jnp.where(small, 0.0, norm)[..., 0]
+
+
+def top_k_masked(scores: jax.Array, mask: jax.Array, k: int):
+    """Exact top-k of ``scores`` f32[N] over ``mask`` bool[N]; masked pairs are −inf first.
+
+    Returns:
+      (values f32[k], idx i32[k]); ties go to the lower index.
+    """
+    return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), k)
+
+
+def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
+            eps: float = EPS) -> tuple[jax.Array, dict]:
+    """The sub-goal g(s) of one state (vmap over states with ``in_axes=(None, 0, None)``).
+
+    Args:
+      extractor_params: {"w_k": f32[H, K], "w_v": f32[H, V]}.
+      phi: f32[H], φ(s). Callers decide whether gradient flows into it.
+      memory: a single-seed ``Memory`` with N ≥ k pairs.
+      k: how many pairs to attend to (static).
+      eps: ‖ĝ‖ below this gives g = 0.
+
+    Returns:
+      g f32[V] (unit norm or zero) and aux: "idx" i32[k] chosen pairs, "weights"
+      f32[k] softmax weights (0 for masked picks), "scores" f32[k], "g_norm" f32[].
+    """
+    query = phi @ extractor_params["w_k"]  # [K]
+    top, idx = top_k_masked(keys(extractor_params, memory) @ query, memory.mask, k)
+    valid = top > -jnp.inf
+    # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so
+    # an all-masked memory yields α = 0 and g = 0 instead of NaN.
+    logits = jnp.where(valid, top, jnp.finfo(top.dtype).min)
+    weights = jax.nn.softmax(logits) * valid
+    g_hat = jax.nn.relu(weights @ values(extractor_params, memory, idx))  # [V]
+    g, g_norm = safe_normalize(g_hat, eps)
+    return g, {"idx": idx, "weights": weights, "scores": top, "g_norm": g_norm}
