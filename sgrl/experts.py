@@ -336,6 +336,8 @@ def _check_structure(arrays: Mapping[str, np.ndarray], meta, path: Path) -> None
             problems.append("pairs are not consecutive frames")
         elif np.any(np.isin(pairs[:, 1], starts)):
             problems.append("a pair crosses an episode boundary")
+    if len(pairs) != num_frames - len(starts):
+        problems.append("pair count is not frames minus episodes")
     if problems:
         raise DatasetError(f"{path}: {'; '.join(problems)}; {_recollect_hint(meta)}")
 
@@ -495,8 +497,11 @@ def _run_episode(env, policy, rec, seed, rng, epsilon, pairs_left, on_step) -> N
     for _ in range(pairs_left):
         action = _act(policy, obs, env, rng, epsilon)
         obs, reward, terminated, truncated, _ = env.step(action)
-        rec.step(action, obs, reward)
-        on_step()
+        if terminated:  # the env repeats the last frame: no new state, keep the reward only
+            rec.returns[-1] += float(reward)
+        else:
+            rec.step(action, obs, reward)
+            on_step()
         if terminated or truncated:
             rec.end(terminated, truncated)
             return
@@ -520,7 +525,10 @@ def collect(
     Episode e is reset with the e-th seed drawn from `np.random.SeedSequence(seed)`,
     so a dataset is a deterministic function of (env, policy, seed). When the pair
     limit falls inside an episode, that episode is kept up to the limit (neither
-    terminated nor truncated in the file).
+    terminated nor truncated in the file). A terminating step has no next state
+    (`DoomEnv` repeats the last frame), so it adds its reward to the episode's
+    return but no frame and no pair; a truncating step's frame is a real state
+    and is kept. Hence F = N + E.
 
     Args:
       env: a gymnasium env with Discrete actions and u8[80,80,1] observations
@@ -614,3 +622,117 @@ def evaluate(
     returns = np.asarray(returns, np.float64)
     stderr = returns.std(ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0.0
     return float(returns.mean()), float(stderr), returns
+
+
+# --------------------------------------------------------------------------- experts and CLI
+
+
+class RandomPolicy:
+    """Uniformly random actions (the baseline the scripted experts must beat).
+
+    Args:
+      num_actions: size of the Discrete action space.
+      seed: seeds its own generator (no global RNG).
+    """
+
+    def __init__(self, num_actions: int, seed: int = 0):
+        self.num_actions = num_actions
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(5)[4])
+
+    def __call__(self, obs: np.ndarray, privileged: Any) -> int:
+        return int(self.rng.integers(self.num_actions))
+
+
+def make_expert(name: str, env, seed: int = 0) -> Policy:
+    """An expert policy by name: ``"scripted"`` (per task) or ``"random"``.
+
+    A trained expert (a later issue) plugs in here as another name returning a
+    ``policy(obs, privileged) -> int``.
+    """
+    if name == "scripted":
+        from sgrl.scripted import scripted_expert
+
+        return scripted_expert(env.unwrapped.task)
+    if name == "random":
+        return RandomPolicy(int(env.action_space.n), seed)
+    raise ValueError(f"unknown expert {name!r}; valid experts: scripted, random")
+
+
+def default_path(task: str, profile: str, expert: str) -> Path:
+    """``data/experts/<task>-<profile>-<expert>.npz``."""
+    return Path("data") / "experts" / f"{task}-{profile}-{expert}.npz"
+
+
+@dataclass(frozen=True)
+class Args:
+    """Collect an expert dataset (default) or score an expert (`--evaluate N`)."""
+
+    task: str = "basic"
+    """Task name (basic, corridor, defend_center, health, predict_position)."""
+    expert: str = "scripted"
+    """Expert policy: scripted or random."""
+    profile: str = "paper"
+    """Task settings profile: paper or vizdoom."""
+    out: Path | None = None
+    """Output file; default data/experts/<task>-<profile>-<expert>.npz."""
+    episodes: int = DEFAULT_MAX_EPISODES
+    """Stop collecting after this many episodes..."""
+    pairs: int = DEFAULT_MAX_PAIRS
+    """...or after this many state pairs, whichever comes first."""
+    seed: int = 0
+    """Collection (or evaluation) seed; episode seeds are drawn from it."""
+    epsilon: float = DEFAULT_EPSILON
+    """Exploration of the expert while collecting."""
+    evaluate: int = 0
+    """If > 0, do not collect: score the expert over this many episodes."""
+    eval_epsilon: float = 0.0
+    """Exploration while evaluating (0 = the expert itself)."""
+
+
+def run(args: Args) -> Path | tuple[float, float]:
+    """Runs the CLI: collects and saves a dataset, or evaluates the expert."""
+    import time
+
+    from sgrl.envs import make
+
+    env = make(args.task, args.profile, privileged=args.expert == "scripted")
+    try:
+        policy = make_expert(args.expert, env, args.seed)
+        start = time.perf_counter()
+        if args.evaluate > 0:
+            mean, stderr, _ = evaluate(
+                env, policy, args.evaluate, seed=args.seed, epsilon=args.eval_epsilon, progress=True
+            )
+            print(
+                f"{args.task} ({args.profile}) {args.expert}: {mean:.2f} ± {stderr:.2f} "
+                f"over {args.evaluate} episodes, epsilon {args.eval_epsilon} "
+                f"[{time.perf_counter() - start:.1f}s]"
+            )
+            return mean, stderr
+        dataset = collect(
+            env,
+            policy,
+            task=env.unwrapped.task.name,
+            profile=args.profile,
+            expert=args.expert,
+            seed=args.seed,
+            max_episodes=args.episodes,
+            max_pairs=args.pairs,
+            epsilon=args.epsilon,
+        )
+        path = save(args.out or default_path(args.task, args.profile, args.expert), dataset)
+        a = dataset.arrays
+        print(
+            f"wrote {path}: {len(a['pairs'])} pairs, {len(a['episode_starts'])} episodes, "
+            f"{len(a['frames'])} frames, mean return {a['returns'].mean():.2f} "
+            f"[{time.perf_counter() - start:.1f}s]"
+        )
+        return path
+    finally:
+        env.close()
+
+
+if __name__ == "__main__":
+    import tyro
+
+    run(tyro.cli(Args))
