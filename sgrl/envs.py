@@ -322,6 +322,13 @@ class DoomEnv(gym.Env):
         frame's top-left, x to the right and y down; ``box`` is in engine pixels
         (240×320 frame), ``obs_box`` in observation pixels (80×80).
 
+        Velocities are map units per tic and come from the engine's momentum:
+        projectiles have it (a rocket flies at 20), but walking monsters move in
+        steps and report 0, so to lead a target difference its positions
+        between steps (``frame_skip`` tics apart). In predict_position an ATTACK
+        in the first step, or held since then, does not fire the launcher;
+        press it later (releasing once if it was held).
+
         Returns:
             A dict:
 

@@ -253,3 +253,20 @@ def test_close_is_idempotent_and_reset_restarts(make_env):
     env.close()
     obs, _ = env.reset(seed=0)  # a closed (or crashed) engine is started again
     assert obs.shape == (80, 80, 1)
+
+
+def test_predict_position_launcher_ignores_a_first_step_attack(make_env):
+    """An engine quirk scripted experts must know (docs/envs.md): fire from step 1 on."""
+    env = make_env("predict_position", privileged=True)
+    attack = 1 + env.task.buttons.index("ATTACK")
+
+    def rocket_after(press_at):
+        env.reset(seed=0)
+        for t in range(6):
+            env.step(attack if t == press_at else 0)
+        return any(o["name"] == "Rocket" for o in env.privileged_state()["objects"])
+
+    assert not rocket_after(0)
+    assert rocket_after(1)
+    rocket = next(o for o in env.privileged_state()["objects"] if o["name"] == "Rocket")
+    assert rocket["vx"] ** 2 + rocket["vy"] ** 2 == pytest.approx(20.0**2)
