@@ -1,0 +1,115 @@
+"""S ViZDoom environments, one per seed, stepped in lockstep by one jitted, vmapped `act`.
+
+The host loops over environments only; acting for all seeds is one call. Each
+environment draws its episode seeds from its own `np.random.SeedSequence`, so seed
+i's episodes do not depend on how many seeds run beside it. The episode in
+progress is described by (episode seed, actions so far): ViZDoom is
+deterministic given both, so `restore` rebuilds it exactly after a restart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+EnvFn = Callable[[], Any]
+
+
+class EnvGroup:
+    """One environment per seed with episode bookkeeping.
+
+    Args:
+      env_fn: builds one environment (a `sgrl.envs.DoomEnv`).
+      seeds: the run seed of each environment; `purpose` separates train from eval streams.
+    """
+
+    def __init__(self, env_fn: EnvFn, seeds: list[int], purpose: int):
+        self.env_fn = env_fn
+        self.envs = [env_fn() for _ in seeds]
+        self.seed_seqs = [np.random.SeedSequence([int(s), purpose]) for s in seeds]
+        self.rngs = [np.random.default_rng(ss) for ss in self.seed_seqs]
+        S = len(seeds)
+        self.obs = np.zeros((S, *self.envs[0].observation_space.shape), np.uint8)
+        self.episode_seed = np.zeros(S, np.int64)
+        self.actions: list[list[int]] = [[] for _ in range(S)]
+        self.returns = np.zeros(S, np.float64)
+        self.restarts = np.zeros(S, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, i: int, episode_seed: int | None = None) -> None:
+        """Starts environment i's next episode (from its seed stream unless given)."""
+        if episode_seed is None:
+            episode_seed = int(self.rngs[i].integers(2**31 - 1))
+        self.episode_seed[i] = episode_seed
+        self.obs[i], _ = self.envs[i].reset(seed=episode_seed)
+        self.actions[i] = []
+        self.returns[i] = 0.0
+
+    def reset_all(self) -> None:
+        for i in range(len(self)):
+            self.reset(i)
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None):
+        """Steps every active environment once.
+
+        Args:
+          actions: i32[S]; active: bool[S] or None (all).
+
+        Returns:
+          (next_obs u8[S,...], reward f32[S], terminated bool[S], truncated bool[S],
+          episode_return f64[S] — the finished episode's return where it ended, else 0).
+          Inactive environments report zeros and do not move.
+        """
+        S = len(self)
+        active = np.ones(S, bool) if active is None else active
+        next_obs = self.obs.copy()
+        reward = np.zeros(S, np.float32)
+        term, trunc = np.zeros(S, bool), np.zeros(S, bool)
+        finished = np.zeros(S, np.float64)
+        for i in np.flatnonzero(active):
+            a = int(actions[i])
+            next_obs[i], r, term[i], trunc[i], _ = self.envs[i].step(a)
+            reward[i] = r
+            self.actions[i].append(a)
+            self.returns[i] += r
+            finished[i] = self.returns[i]
+        self.obs = next_obs.copy()
+        return next_obs, reward, term, trunc, np.where(term | trunc, finished, 0.0)
+
+    # --------------------------------------------------------------- resume
+    def host_state(self) -> dict[str, Any]:
+        """JSON-able state: RNG streams and the episodes in progress."""
+        return {
+            "rng": [r.bit_generator.state for r in self.rngs],
+            "episode_seed": self.episode_seed.tolist(),
+            "actions": [list(a) for a in self.actions],
+            "restarts": self.restarts.tolist(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Puts every environment back where `host_state` saw it, by replaying its actions."""
+        for i, (rng_state, seed, actions) in enumerate(
+                zip(state["rng"], state["episode_seed"], state["actions"], strict=True)):
+            self.rngs[i].bit_generator.state = rng_state
+            self.replay_episode(i, int(seed), actions)
+        self.restarts[:] = state["restarts"]
+
+    def replay_episode(self, i: int, seed: int, actions: list[int]) -> None:
+        """Re-runs environment i's episode from its seed through `actions`."""
+        self.reset(i, seed)
+        for a in actions:
+            self.obs[i], r, term, trunc, _ = self.envs[i].step(int(a))
+            self.actions[i].append(int(a))
+            self.returns[i] += r
+            if term or trunc:
+                raise RuntimeError(
+                    f"replaying episode seed {seed} of environment {i} ended early: the "
+                    "engine is not deterministic here; the run cannot resume exactly")
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()

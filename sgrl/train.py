@@ -1,0 +1,458 @@
+"""The epoch loop: act → store → update → evaluate → log → checkpoint, for S seeds at once.
+
+Every seed is an independent run with seed `cfg.seed + i`; the learner state,
+the replay and the memory cache carry a leading `[S]` axis and one
+`jit(vmap(update))` trains them all. The host loops over environments only.
+
+A run is a function of its config: episode seeds come from per-seed
+`SeedSequence`s, acting keys are `fold_in(key(seed), step)`, replay sampling has
+its own per-seed generator, and everything that is not derivable (learner state,
+replay, RNG states, the episode in progress as seed + actions) is checkpointed,
+so a killed run resumes to the same metrics, line for line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgrl import learner as L
+from sgrl import subgoals
+from sgrl.actors import EnvGroup
+from sgrl.checkpoint import Checkpointer
+from sgrl.config import Config, ConfigError, learner_agent, resolve
+from sgrl.logs import MetricsLog, TensorBoard, plot_curves
+from sgrl.replay import Replay
+
+TRAIN_STREAM, EVAL_STREAM, ACT_STREAM, DROP_STREAM = 1, 2, 3, 4
+# Fields that may change when the same run directory is started again: extending a
+# finished run by more epochs, or turning the plot off, does not change what was done.
+RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints")
+
+
+class RunError(RuntimeError):
+    """The run cannot start or continue; the message says why and what to do."""
+
+
+# --------------------------------------------------------------------------- set-up
+def prepare_run_dir(cfg: Config) -> bool:
+    """Creates the run directory or checks that it belongs to this config.
+
+    Returns:
+      True when the directory holds this run already (resume), False for a new run.
+    """
+    run = Path(cfg.run_dir)
+    saved = run / "config.json"
+    if saved.exists():
+        old = json.loads(saved.read_text())
+        new = dataclasses.asdict(cfg)
+        diff = sorted(k for k in set(old) | set(new)
+                      if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
+        if diff:
+            changes = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff)
+            raise RunError(f"{run} holds another run ({changes}). Pass another --run-dir "
+                           "(RUN=...), or delete that directory to start over.")
+        _write_atomic(saved, cfg.to_json())
+        return True
+    if run.exists() and any(run.iterdir()):
+        raise RunError(f"{run} exists and is not an sgrl run (no config.json); "
+                       "pass another --run-dir (RUN=...)")
+    run.mkdir(parents=True, exist_ok=True)
+    _write_atomic(saved, cfg.to_json())
+    return False
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
+    return L.LearnerConfig(
+        agent=learner_agent(cfg.agent), num_actions=num_actions, lr=cfg.lr, gamma=cfg.gamma,
+        n_step=cfg.n_step, beta=cfg.beta, target_period=cfg.target_period, top_k=cfg.top_k)
+
+
+def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
+    """The [S]-seeded expert memory, and the expert's actions for `lfd` (else None).
+
+    `dqn` reads no expert data: it gets a one-pair, fully masked memory.
+    """
+    from sgrl import experts
+
+    S = len(seeds)
+    if cfg.agent == "dqn":
+        memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
+                                      mask=np.zeros(1, bool))
+        return subgoals.broadcast_seeds(memory, S), None
+    if not Path(cfg.expert).exists():
+        raise RunError(f"expert dataset {cfg.expert} does not exist: make it with "
+                       f"`make expert TASK={cfg.task}` (or pass --expert PATH)")
+    states = experts.load_states(cfg.expert, task=cfg.task, profile=cfg.profile)
+    if cfg.top_k > len(states.pairs):
+        raise ConfigError(f"--top-k {cfg.top_k} exceeds the {len(states.pairs)} pairs of "
+                          f"{cfg.expert}; lower it or collect more expert data")
+    memory = subgoals.broadcast_seeds(subgoals.make_memory(states.frames, states.pairs), S)
+    if cfg.memory_keep < 1:
+        # Each seed drops its own pairs, once, before learning starts (ours-half-data).
+        keys = jnp.stack([jax.random.fold_in(jax.random.key(s), DROP_STREAM) for s in seeds])
+        mask = jax.vmap(lambda k, m: jax.random.uniform(k, m.shape) < cfg.memory_keep
+                        )(keys, memory.mask) & memory.mask
+        memory = memory.replace(mask=mask)
+    actions = experts.load_actions(cfg.expert) if cfg.agent == "lfd" else None
+    return memory, actions
+
+
+class Learner:
+    """The jitted, seed-vmapped learner functions of one run."""
+
+    def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory):
+        axes = subgoals.seed_axes(memory)
+        self.uses_memory = lcfg.agent == "ours"
+        self.update = jax.jit(jax.vmap(L.make_update(lcfg), in_axes=(0, 0, axes)),
+                              donate_argnums=0)
+        act = L.make_act(lcfg)
+
+        def act_all(params, memory, obs, base_keys, counter, epsilon):
+            keys = jax.vmap(jax.random.fold_in, (0, None))(base_keys, counter)
+            return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys,
+                                                                  epsilon)
+
+        self.act = jax.jit(act_all)
+        enc = L.encoder(lcfg, lcfg.act_impl)
+        self.encode = jax.jit(jax.vmap(lambda p, o: enc.apply(p["encoder"], o[None])[0]))
+        self.guidance = jax.jit(jax.vmap(L.guidance_reward))
+        self.refresh = jax.jit(jax.vmap(L.make_refresh(lcfg), in_axes=(0, axes),
+                                        out_axes=axes))
+
+
+def epsilon(cfg: Config, epoch: int) -> float:
+    """ε of an epoch: eps_start × eps_decay^epoch, floored at eps_min."""
+    return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay**epoch)
+
+
+# ------------------------------------------------------------------------- the run
+class Run:
+    """One training run of S seeds: its environments, buffers, learner and counters."""
+
+    def __init__(self, cfg: Config):
+        from sgrl import envs
+
+        self.cfg = cfg
+        self.resume = prepare_run_dir(cfg)
+        self.run_dir = Path(cfg.run_dir)
+        self.seeds = [cfg.seed + i for i in range(cfg.seeds)]
+        overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
+        env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
+        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM)
+        self.eval_envs = EnvGroup(env_fn, self.seeds, EVAL_STREAM)
+        # The same evaluation episodes at every epoch: curves measure the agent, not the draw.
+        self.eval_seeds = [[int(r.integers(2**31 - 1)) for _ in range(cfg.eval_episodes)]
+                           for r in self.eval_envs.rngs]
+        self.obs_shape = self.train_envs.obs.shape[1:]
+        self.lcfg = learner_config(cfg, int(self.train_envs.envs[0].action_space.n))
+        self.memory, self.expert_actions = load_memory(cfg, self.seeds)
+        self.learner = Learner(self.lcfg, self.memory)
+        self.replay = Replay(cfg.seeds, cfg.replay_capacity, self.obs_shape, cfg.n_step,
+                             self.seeds)
+        root = [jax.random.key(s) for s in self.seeds]
+        self.act_keys = jnp.stack([jax.random.fold_in(k, ACT_STREAM) for k in root])
+        self.eval_keys = jnp.stack([jax.random.fold_in(k, EVAL_STREAM) for k in root])
+        self.state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(jnp.stack(root))
+        if self.expert_actions is not None:
+            self.expert_frames = np.asarray(self.memory.frames)
+            self.expert_pairs = np.asarray(self.memory.pairs)
+            self.expert_rngs = [np.random.default_rng(np.random.SeedSequence([s, 0xE4]))
+                                for s in self.seeds]
+        self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
+        self.t = 0  # environment steps per seed
+        self.updates = 0
+        self._new_epoch_accumulators()
+        self.pending = np.zeros(cfg.seeds, bool)  # guidance of the last transition not yet known
+        self.prev_phi = self.prev_g = None
+        self.stop_signal: int | None = None
+        self.timers = dict(env_time=0.0, learner_time=0.0)
+
+    def _new_epoch_accumulators(self) -> None:
+        self.update_metrics: list[dict[str, Any]] = []
+        self.train_returns: list[list[float]] = [[] for _ in self.seeds]
+        self.guidance_sum = np.zeros(self.cfg.seeds)
+        self.guidance_count = 0
+
+    # ----------------------------------------------------------------- acting
+    def act_step(self) -> None:
+        """One environment step for every seed, stored in the replay."""
+        cfg, envs_ = self.cfg, self.train_envs
+        t0 = time.perf_counter()
+        eps = epsilon(cfg, self.t // cfg.steps_per_epoch)
+        actions, aux = self.learner.act(self.state.params, self.memory, envs_.obs,
+                                        self.act_keys, self.t, eps)
+        if self.learner.uses_memory and self.pending.any():
+            self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
+        actions = np.asarray(actions)
+        t1 = time.perf_counter()
+        next_obs, reward, term, trunc, finished = envs_.step(actions)
+        self.timers["env_time"] += time.perf_counter() - t1
+        self.timers["learner_time"] += t1 - t0
+        self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
+        ended = term | trunc
+        if self.learner.uses_memory:
+            self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
+            if ended.any():  # the final state is never acted on: encode it for r^i
+                phi_final = self.learner.encode(self.state.params, next_obs)
+                self._store_guidance(aux["phi"], phi_final, aux["g"], ended)
+        for i in np.flatnonzero(ended):
+            self.train_returns[i].append(float(finished[i]))
+            t1 = time.perf_counter()
+            envs_.reset(i)
+            self.timers["env_time"] += time.perf_counter() - t1
+        if ended.any():
+            self.replay.start(envs_.obs, ended)
+
+    def _store_guidance(self, phi_tm1, phi_t, g_tm1, which: np.ndarray) -> None:
+        r_i = np.asarray(self.learner.guidance(self.state.params, phi_tm1, phi_t, g_tm1))
+        self.replay.set_guidance(r_i, which)
+        self.guidance_sum += np.where(which, r_i, 0.0)
+        self.guidance_count += int(which.sum())
+
+    # --------------------------------------------------------------- learning
+    def learn_step(self) -> None:
+        """One update of every seed, once each seed's buffer holds a batch."""
+        cfg = self.cfg
+        if self.t % cfg.update_every or self.replay.size().min() < cfg.batch_size:
+            return
+        t0 = time.perf_counter()
+        refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
+        if refresh_due and self.learner.uses_memory:
+            self.memory = self.learner.refresh(self.state.params, self.memory)
+        batch = self._expert_batch() if self.expert_actions is not None else \
+            self.replay.sample(cfg.batch_size)
+        self.state, metrics = self.learner.update(self.state, batch, self.memory)
+        self.update_metrics.append(metrics)
+        self.updates += 1
+        self.timers["learner_time"] += time.perf_counter() - t0
+
+    def _expert_batch(self) -> L.Batch:
+        """LfD trains on the expert's (state, action) pairs only; the rest of the batch is 0."""
+        B, n = self.cfg.batch_size, self.cfg.n_step
+        idx = np.stack([r.integers(len(self.expert_pairs), size=B) for r in self.expert_rngs])
+        obs = self.expert_frames[self.expert_pairs[idx, 0]]
+        zeros = np.zeros(idx.shape + (n,), np.float32)
+        return L.Batch(obs=obs, action=self.expert_actions[idx].astype(np.int32), obs_tp1=obs,
+                       rewards=zeros, guidance=zeros, terminated=zeros, truncated=zeros,
+                       obs_tpn=obs)
+
+    # ------------------------------------------------------------- evaluation
+    def evaluate(self, epoch: int) -> list[list[float]]:
+        """The same `eval_episodes` episodes per seed, played ε-greedily (eval_epsilon)."""
+        envs_, E = self.eval_envs, self.cfg.eval_episodes
+        done = np.zeros(len(self.seeds), int)
+        returns: list[list[float]] = [[] for _ in self.seeds]
+        for i in range(len(self.seeds)):
+            envs_.reset(i, self.eval_seeds[i][0])
+        step = 0
+        while (done < E).any():
+            actions, _ = self.learner.act(self.state.params, self.memory, envs_.obs,
+                                          self.eval_keys, epoch * 1_000_000 + step,
+                                          self.cfg.eval_epsilon)
+            _, _, term, trunc, finished = envs_.step(np.asarray(actions), done < E)
+            for i in np.flatnonzero(term | trunc):
+                returns[i].append(float(finished[i]))
+                done[i] += 1
+                if done[i] < E:
+                    envs_.reset(i, self.eval_seeds[i][done[i]])
+            step += 1
+        return returns
+
+    # --------------------------------------------------------------- logging
+    def epoch_lines(self, epoch: int, eval_returns, epoch_time: float,
+                    wall_time: float) -> list[dict[str, Any]]:
+        """The metrics lines of a finished epoch, one per seed."""
+        cfg = self.cfg
+        means: dict[str, np.ndarray] = {}
+        if self.update_metrics:
+            stacked = jax.device_get(self.update_metrics)
+            for name in stacked[0]:
+                means[name] = np.mean(np.stack([np.asarray(m[name]) for m in stacked]), 0)
+        guidance = self.guidance_sum / max(1, self.guidance_count / len(self.seeds))
+        env_steps = cfg.steps_per_epoch
+        lines = []
+        for i, seed in enumerate(self.seeds):
+            line = dict(task=cfg.task, agent=cfg.agent, seed=seed, epoch=epoch,
+                        env_steps=self.t, updates=self.updates, epsilon=epsilon(cfg, epoch),
+                        eval_return_mean=float(np.mean(eval_returns[i])),
+                        eval_return_std=float(np.std(eval_returns[i])),
+                        eval_episodes=len(eval_returns[i]),
+                        train_episode_returns=self.train_returns[i],
+                        train_episodes=len(self.train_returns[i]),
+                        guidance_mean=float(guidance[i]),
+                        env_restarts=int(self.train_envs.restarts[i]
+                                         + self.eval_envs.restarts[i]))
+            line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
+            line.update(epoch_time=epoch_time, wall_time=wall_time,
+                        env_steps_per_s=env_steps * len(self.seeds) / epoch_time,
+                        updates_per_s=len(self.update_metrics) * len(self.seeds) / epoch_time,
+                        **{k: v for k, v in self.timers.items()})
+            lines.append(line)
+        return lines
+
+    # ---------------------------------------------------------- checkpoints
+    def save(self) -> None:
+        """Checkpoints everything that is not derivable from the config, at step `t`."""
+        host = {
+            "t": self.t, "updates": self.updates,
+            "train_envs": self.train_envs.host_state(),
+            "eval_restarts": self.eval_envs.restarts.tolist(),
+            "replay_rng": self.replay.rng_states(),
+            "update_metrics": [{k: np.asarray(v).tolist() for k, v in m.items()}
+                               for m in jax.device_get(self.update_metrics)],
+            "train_returns": self.train_returns,
+            "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
+            "pending": self.pending.tolist(),
+            "prev_phi": None if self.prev_phi is None else np.asarray(self.prev_phi).tolist(),
+            "prev_g": None if self.prev_g is None else np.asarray(self.prev_g).tolist(),
+            "expert_rng": ([r.bit_generator.state for r in self.expert_rngs]
+                           if self.expert_actions is not None else None),
+        }
+        state = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask}
+        self.checkpointer.save(self.t, state, self.replay.state_dict(), host)
+
+    def restore(self) -> list[str]:
+        """Loads the newest readable checkpoint; returns warnings about skipped ones."""
+        target = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask}
+        out = self.checkpointer.restore(target, self.replay.state_dict())
+        if out is None:
+            return []
+        _, state, replay, host, warnings = out
+        self.state = state["train"]
+        self.memory = self.memory.replace(cache=state["cache"], mask=state["mask"])
+        self.replay.load_state_dict(replay, host["replay_rng"])
+        self.t, self.updates = host["t"], host["updates"]
+        self.train_envs.restore(host["train_envs"])
+        self.eval_envs.restarts[:] = host["eval_restarts"]
+        self.update_metrics = [{k: np.asarray(v, np.float32) for k, v in m.items()}
+                               for m in host["update_metrics"]]
+        self.train_returns = host["train_returns"]
+        self.guidance_sum = np.asarray(host["guidance_sum"])
+        self.guidance_count = host["guidance_count"]
+        self.pending = np.asarray(host["pending"], bool)
+        as_f32 = lambda x: None if x is None else jnp.asarray(x, jnp.float32)  # noqa: E731
+        self.prev_phi, self.prev_g = as_f32(host["prev_phi"]), as_f32(host["prev_g"])
+        if self.expert_actions is not None:
+            for r, s in zip(self.expert_rngs, host["expert_rng"], strict=True):
+                r.bit_generator.state = s
+        return warnings
+
+    def close(self) -> None:
+        self.checkpointer.close()
+        self.train_envs.close()
+        self.eval_envs.close()
+
+
+# ------------------------------------------------------------------------ the loop
+def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
+    """Trains `cfg.seeds` seeds of `cfg.agent` on `cfg.task`, resuming `cfg.run_dir` if it exists.
+
+    Args:
+      cfg: the run's config (task defaults are filled by `resolve`).
+      progress_fn: optional `progress_fn(epoch, lines)` called after each epoch.
+
+    Returns:
+      (params with a leading [S] axis, every metrics line of the run).
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    cfg = resolve(cfg)
+    run = Run(cfg)
+    try:
+        warnings = run.restore() if run.resume else []
+        for w in warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        if run.t == 0 and not run.replay.started.any():
+            run.train_envs.reset_all()
+            run.replay.start(run.train_envs.obs)
+        spe, total = cfg.steps_per_epoch, cfg.epochs * cfg.steps_per_epoch
+        log = MetricsLog(run.run_dir, resume_epoch=run.t // spe)
+        board = TensorBoard(run.run_dir, cfg.seeds, cfg.seed)
+        print(f"sgrl: {cfg.agent} on {cfg.task} ({cfg.profile}), {cfg.seeds} seed(s), preset "
+              f"{cfg.preset} -> {run.run_dir}" + (f" (resuming at step {run.t})" if run.t else ""))
+        print(f"sgrl: replay {run.replay.bytes_per_seed() / 2**20:.1f} MiB per seed, expert "
+              f"memory {int(np.asarray(run.memory.mask[0]).sum())} pairs")
+        handlers = _catch_stop_signals(run)
+        start = time.perf_counter()
+        epoch_start = start
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/"
+                      "{task.total} steps"), TimeRemainingColumn(), transient=False) as bar:
+            task = bar.add_task(f"epoch {run.t // spe}", total=total, completed=run.t)
+            while run.t < total and run.stop_signal is None:
+                epoch = run.t // spe
+                if run.t % spe == 0:
+                    epoch_start = time.perf_counter()
+                    if run.learner.uses_memory and cfg.memory_refresh == 0:
+                        run.memory = run.learner.refresh(run.state.params, run.memory)
+                run.act_step()
+                run.t += 1
+                run.learn_step()
+                bar.update(task, completed=run.t)
+                if run.t % spe:
+                    continue
+                lines = _finish_epoch(run, epoch, epoch_start, start, log, board)
+                if progress_fn is not None:
+                    progress_fn(epoch, lines)
+                bar.update(task, description=f"epoch {epoch + 1} eval "
+                           f"{np.mean([m['eval_return_mean'] for m in lines]):.2f}")
+                if (epoch + 1) % cfg.checkpoint_every == 0 or run.t == total:
+                    run.save()
+        if run.stop_signal is not None:
+            run.save()
+            print(f"sgrl: stopped by signal {run.stop_signal} at step {run.t}; checkpoint "
+                  f"saved. Run the same command to resume.", file=sys.stderr)
+        _restore_signals(handlers)
+        board.close()
+        return run.state.params, log.lines
+    finally:
+        run.close()
+
+
+def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: MetricsLog,
+                  board: TensorBoard) -> list[dict[str, Any]]:
+    cfg = run.cfg
+    eval_returns = run.evaluate(epoch)
+    now = time.perf_counter()
+    lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
+    run._new_epoch_accumulators()
+    run.timers = dict(env_time=0.0, learner_time=0.0)
+    log.write(lines)
+    board.write(lines)
+    if cfg.plot:
+        plot_curves(log.lines, run.run_dir / "curves.png", f"{cfg.task} ({cfg.profile})")
+    mean = np.mean([m["eval_return_mean"] for m in lines])
+    print(f"epoch {epoch + 1}/{cfg.epochs}: eval return {mean:.2f} (mean of "
+          f"{cfg.seeds} seed(s)), eps {lines[0]['epsilon']:.3f}, "
+          f"{lines[0]['env_steps_per_s']:.0f} env steps/s", flush=True)
+    return lines
+
+
+def _catch_stop_signals(run: Run) -> dict:
+    """SIGINT and SIGTERM stop the loop at the next step boundary, which then checkpoints."""
+    def handler(signum, frame):
+        del frame
+        run.stop_signal = signum
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore_signals(handlers: dict) -> None:
+    for s, h in handlers.items():
+        signal.signal(s, h)
