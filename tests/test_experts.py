@@ -1,59 +1,62 @@
-"""Expert datasets: round trip, every refusal, atomic write, limits, no action leak."""
+"""Expert datasets on the real engine: round trip, every refusal, atomic write, limits,
+no action leak, and each scripted expert against a random policy."""
 
 import dataclasses
 import json
 import zipfile
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
-from sgrl import experts
+from sgrl import envs, experts, scripted
 from sgrl.experts import DatasetError, ExpertStates
 
 
-class CountingEnv(gym.Env):
-    """A tiny gymnasium env: frame t is filled with t; episode e lasts 3 + seed % 4 steps."""
-
-    observation_space = gym.spaces.Box(0, 255, (80, 80, 1), np.uint8)
-    action_space = gym.spaces.Discrete(3)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t, self.length = 0, 3 + seed % 4
-        return self._obs(), {}
-
-    def step(self, action):
-        self.t += 1
-        done = self.t >= self.length
-        return self._obs(), float(action), done and self.t % 2 == 0, done and self.t % 2 == 1, {}
-
-    def _obs(self):
-        return np.full((80, 80, 1), self.t, np.uint8)
+def ALWAYS_ATTACK(obs, privileged):  # noqa: N802  (basic: action 1 presses ATTACK)
+    return 1
 
 
-def _collect_fake(**kw):
-    kw = {"task": "basic", "profile": "paper", "expert": "fake", "progress": False, **kw}
-    return experts.collect(CountingEnv(), lambda obs, priv: 1, **kw)
+def IDLE(obs, privileged):  # noqa: N802  (action 0 is the no-op)
+    return 0
+
+
+@pytest.fixture(scope="module")
+def basic_env():
+    env = envs.make("basic", privileged=True)
+    yield env
+    env.close()
+
+
+def _collect(env, policy=None, **kw):
+    policy = policy or scripted.scripted_expert(env.task)
+    kw = {"task": env.task.name, "profile": "paper", "expert": "scripted", "progress": False, **kw}
+    return experts.collect(env, policy, **kw)
+
+
+@pytest.fixture(scope="module")
+def basic_dataset(basic_env):
+    return _collect(basic_env, max_episodes=4, max_pairs=10_000, epsilon=0.2)
 
 
 @pytest.fixture
-def fake_file(tmp_path):
-    dataset = _collect_fake(max_episodes=20, max_pairs=50, epsilon=0.3)
-    return experts.save(tmp_path / "d.npz", dataset), dataset
+def saved_file(tmp_path, basic_dataset):
+    """A real collected basic dataset, saved to a temp directory."""
+    return experts.save(tmp_path / "d.npz", basic_dataset), basic_dataset
 
 
 # --------------------------------------------------------------------------- format
 
 
-def test_round_trip_fake(fake_file):
-    path, dataset = fake_file
+def test_round_trip(saved_file):
+    path, dataset = saved_file
     states = experts.load_states(path, task="basic", profile="paper")
     for name in ("frames", "pairs", "episode_starts", "returns"):
         np.testing.assert_array_equal(getattr(states, name), dataset.arrays[name])
     np.testing.assert_array_equal(experts.load_actions(path), dataset.arrays["actions"])
-    assert states.meta["task"] == "basic" and states.meta["expert"] == "fake"
+    assert states.meta["task"] == "basic" and states.meta["expert"] == "scripted"
+    assert states.meta["num_actions"] == 4 and states.frames.shape[1:] == (80, 80, 1)
     assert not states.frames.flags.writeable
+    assert len(states.pairs) == len(states.frames) - len(states.episode_starts)
 
 
 def _rewrite(path, *, meta_edit=None, arrays_edit=None, rehash=True):
@@ -116,8 +119,8 @@ def _set(key, value):
         ),
     ],
 )
-def test_load_refuses(fake_file, edit, kwargs, message):
-    path, _ = fake_file
+def test_load_refuses(saved_file, edit, kwargs, message):
+    path, _ = saved_file
     if edit:
         _rewrite(path, **edit)
     with pytest.raises(DatasetError, match=message) as info:
@@ -126,8 +129,8 @@ def test_load_refuses(fake_file, edit, kwargs, message):
 
 
 @pytest.mark.parametrize("keep", [0.3, 0.9, 0.999])
-def test_load_refuses_truncated_file(fake_file, keep):
-    path, _ = fake_file
+def test_load_refuses_truncated_file(saved_file, keep):
+    path, _ = saved_file
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
     with pytest.raises(DatasetError, match="truncated"):
@@ -160,20 +163,20 @@ def _crashing_writer(real):
     return write
 
 
-def test_atomic_write_crash_leaves_no_file(tmp_path, monkeypatch):
-    dataset = _collect_fake(max_episodes=3)
+def test_atomic_write_crash_leaves_no_file(tmp_path, monkeypatch, basic_dataset):
+    dataset = basic_dataset
     monkeypatch.setattr(experts, "_write_npz", _crashing_writer(experts._write_npz))
     with pytest.raises(KeyboardInterrupt):
         experts.save(tmp_path / "d.npz", dataset)
     assert list(tmp_path.iterdir()) == []  # neither the final name nor a temp file
 
 
-def test_atomic_write_crash_keeps_existing_file(fake_file, monkeypatch):
-    path, old = fake_file
+def test_atomic_write_crash_keeps_existing_file(saved_file, monkeypatch, basic_env):
+    path, _ = saved_file
     before = path.read_bytes()
     monkeypatch.setattr(experts, "_write_npz", _crashing_writer(experts._write_npz))
     with pytest.raises(KeyboardInterrupt):
-        experts.save(path, _collect_fake(max_episodes=2, seed=5))
+        experts.save(path, _collect(basic_env, max_episodes=1, seed=5))
     assert path.read_bytes() == before
     assert sorted(p.name for p in path.parent.iterdir()) == ["d.npz"]
     experts.load_states(path)
@@ -182,8 +185,8 @@ def test_atomic_write_crash_keeps_existing_file(fake_file, monkeypatch):
 # --------------------------------------------------------------------------- no action leak
 
 
-def test_states_api_exposes_no_actions(fake_file, monkeypatch):
-    path, dataset = fake_file
+def test_states_api_exposes_no_actions(saved_file, monkeypatch):
+    path, dataset = saved_file
     read = []
     real_getitem = np.lib.npyio.NpzFile.__getitem__
 
@@ -204,8 +207,8 @@ def test_states_api_exposes_no_actions(fake_file, monkeypatch):
     assert "sha256" not in json.dumps(dict(states.meta))
 
 
-def test_corrupt_actions_do_not_affect_states(fake_file):
-    path, _ = fake_file
+def test_corrupt_actions_do_not_affect_states(saved_file):
+    path, _ = saved_file
     _rewrite(path, arrays_edit=lambda a: a["actions"].__setitem__(0, 2), rehash=False)
     experts.load_states(path)  # never reads the action array
     with pytest.raises(DatasetError, match="checksum mismatch in array 'actions'"):
@@ -215,42 +218,71 @@ def test_corrupt_actions_do_not_affect_states(fake_file):
 # --------------------------------------------------------------------------- collection
 
 
-def test_collect_stops_at_episode_limit():
-    arrays = _collect_fake(max_episodes=4, max_pairs=10_000).arrays
-    assert len(arrays["episode_starts"]) == 4
+def test_collect_stops_at_episode_limit(basic_dataset):
+    arrays = basic_dataset.arrays  # max_episodes=4 reached long before 10,000 pairs
+    assert len(arrays["episode_starts"]) == 4 and len(arrays["pairs"]) < 10_000
     assert np.all(arrays["terminated"] | arrays["truncated"])
     assert len(arrays["pairs"]) == len(arrays["frames"]) - 4
 
 
-def test_collect_stops_at_pair_limit():
-    arrays = _collect_fake(max_episodes=5000, max_pairs=11).arrays
-    assert len(arrays["pairs"]) == 11
+def test_collect_stops_at_pair_limit(basic_env):
+    arrays = _collect(basic_env, IDLE, max_episodes=5000, max_pairs=120, epsilon=0.0).arrays
+    assert len(arrays["pairs"]) == 120  # an idle episode times out after 350 / 4 → 88 steps
+    assert len(arrays["episode_starts"]) == 2
     assert not (arrays["terminated"][-1] or arrays["truncated"][-1])  # cut by the limit
 
 
-def test_collect_is_deterministic_and_seeded():
-    a, b = _collect_fake(max_episodes=6, seed=3), _collect_fake(max_episodes=6, seed=3)
-    c = _collect_fake(max_episodes=6, seed=4)
-    for name in a.arrays:
+def test_collect_is_deterministic_and_seeded(basic_env):
+    a, b = (_collect(basic_env, max_pairs=60, seed=3) for _ in range(2))
+    c = _collect(basic_env, max_pairs=60, seed=4)
+    for name in set(a.arrays) - {"frames"}:
         np.testing.assert_array_equal(a.arrays[name], b.arrays[name])
+    # Game logic is seeded; the renderer's particles (bullet puffs) are not, so a
+    # few pixels of a frame may differ between two runs of the same episode.
+    same = np.all(a.arrays["frames"] == b.arrays["frames"], axis=(1, 2, 3))
+    assert same.mean() > 0.9
     assert not np.array_equal(a.arrays["episode_seeds"], c.arrays["episode_seeds"])
+    assert a.arrays["frames"].std() > 0  # real frames, not a blank screen
 
 
-def test_collect_epsilon_explores():
-    greedy = _collect_fake(max_episodes=30, epsilon=0.0).arrays["actions"]
-    explored = _collect_fake(max_episodes=30, epsilon=0.5).arrays["actions"]
+def test_collect_epsilon_explores(basic_env):
+    greedy = _collect(basic_env, ALWAYS_ATTACK, max_pairs=100, epsilon=0.0).arrays["actions"]
+    explored = _collect(basic_env, ALWAYS_ATTACK, max_pairs=400, epsilon=0.5).arrays["actions"]
     assert np.all(greedy == 1)
-    assert 0.2 < np.mean(explored != 1) < 0.5  # ε · 2/3 of random picks differ
+    assert 0.25 < np.mean(explored != 1) < 0.5  # ε · 3/4 of the random picks differ
 
 
-def test_dataset_is_frozen():
-    dataset = _collect_fake(max_episodes=1)
+def test_dataset_is_frozen(basic_dataset):
     with pytest.raises(dataclasses.FrozenInstanceError):
-        dataset.meta = {}
+        basic_dataset.meta = {}
 
 
-def test_npz_members(fake_file):
-    path, _ = fake_file
+def test_npz_members(saved_file):
+    path, _ = saved_file
     with zipfile.ZipFile(path) as z:
         names = sorted(n.removesuffix(".npy") for n in z.namelist())
     assert names == sorted([*experts._SPECS, "meta"])
+
+
+# --------------------------------------------------------------------------- experts vs random
+
+# task -> (episodes, margin): the scripted expert's mean return over the fixed
+# evaluation seeds must exceed the random policy's by `margin` (100-episode
+# scores in docs/experts.md: basic 77.8 vs -194, corridor ≈2279 vs ≈-70, ...).
+BEATS_RANDOM = {
+    "basic": (10, 100.0),
+    "corridor": (4, 1000.0),
+    "defend_center": (4, 8.0),
+    "health": (3, 800.0),
+    "predict_position": (20, 0.3),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", sorted(BEATS_RANDOM))
+def test_scripted_expert_beats_random(task):
+    episodes, margin = BEATS_RANDOM[task]
+    with envs.make(task, privileged=True) as env:
+        expert, _, _ = experts.evaluate(env, scripted.scripted_expert(env.task), episodes)
+        random, _, _ = experts.evaluate(env, experts.RandomPolicy(env.action_space.n), episodes)
+    assert expert > random + margin, (task, expert, random)
