@@ -268,7 +268,8 @@ def test_npz_members(saved_file):
 
 # task -> (episodes, margin): the scripted expert's mean return over the fixed
 # evaluation seeds must exceed the random policy's by `margin` (100-episode
-# scores in docs/experts.md: basic 77.8 vs -194, corridor ≈2279 vs ≈-70, ...).
+# scores in docs/experts.md: basic 77.8 vs -194, corridor 2263 vs 165, defend_center
+# 22.2 vs 0.1, health 2100 vs 370, predict_position 0.63 vs 0.09).
 BEATS_RANDOM = {
     "basic": (10, 100.0),
     "corridor": (4, 1000.0),
