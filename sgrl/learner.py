@@ -219,6 +219,17 @@ def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
 _LOSSES = {"ours": _ours_loss, "dqn": _dqn_loss, "lfd": _lfd_loss}
 
 
+def make_loss(cfg: LearnerConfig):
+    """Returns ``loss(params, state, batch, memory) -> (loss f32[], metrics)`` for cfg.agent.
+
+    Its metrics "td_loss", "tpg_loss", "bc_loss" are differentiable, so the
+    gradient routing of each loss can be inspected on its own.
+    """
+    if cfg.agent not in AGENTS:
+        raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
+    return partial(_LOSSES[cfg.agent], cfg=cfg)
+
+
 def make_update(cfg: LearnerConfig):
     """Returns the pure, un-jitted ``update(state, batch, memory) -> (state, metrics)``.
 
@@ -226,18 +237,16 @@ def make_update(cfg: LearnerConfig):
     ``metrics`` holds the scalars named in ``METRICS``. The target network is synced
     inside the function with ``optax.periodic_update`` (a traced period).
     """
-    if cfg.agent not in AGENTS:
-        raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
-    loss_fn, tx = _LOSSES[cfg.agent], optimizer(cfg)
+    loss_fn, tx = make_loss(cfg), optimizer(cfg)
 
     def update(state: TrainState, batch: Batch, memory: Memory | None = None):
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, state, batch, memory, cfg)
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, state, batch, memory)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         step = state.step + 1
         target = optax.periodic_update(params, state.target_params, step,
                                        state.hparams["target_period"])
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              step=step), metrics
 

@@ -1,0 +1,204 @@
+"""The learner: gradient routing, seeds, tracing, jit agreement, target sync, a learning check."""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgrl import learner, subgoals
+from sgrl.learner import Batch, LearnerConfig
+
+SHAPE = (16, 16, 1)  # small frames keep compiles short; the layers are the paper's
+B, N_STEP, A = 8, 3, 3
+CFG = LearnerConfig(agent="ours", num_actions=A, n_step=N_STEP, target_period=2)
+init = jax.jit(learner.init, static_argnums=(1, 2))
+
+
+def make_batch(rng, batch=B, n=N_STEP, lead=()) -> Batch:
+    def u8():
+        return rng.integers(0, 256, (*lead, batch, *SHAPE), dtype=np.uint8)
+
+    def f32(p=None):
+        shape = (*lead, batch, n)
+        x = rng.random(shape) < p if p else rng.normal(size=shape)
+        return x.astype(np.float32)
+    return Batch(obs=u8(), action=rng.integers(0, A, (*lead, batch)).astype(np.int32),
+                 obs_tp1=u8(), rewards=f32(), guidance=f32(), terminated=f32(0.2),
+                 truncated=f32(0.2), obs_tpn=u8())
+
+
+@functools.cache
+def _memory():
+    rng = np.random.default_rng(0)
+    mem = subgoals.make_memory(rng.integers(0, 256, (41, *SHAPE), dtype=np.uint8),
+                               np.stack([np.arange(40), np.arange(1, 41)], 1))
+    params = init(jax.random.key(100), CFG, SHAPE).params
+    return jax.jit(learner.make_refresh(CFG))(params, mem)
+
+
+@functools.cache
+def _jit_update():
+    """One compiled update for every test that uses CFG's shapes; it may trace only once."""
+    return jax.jit(chex.assert_max_traces(learner.make_update(CFG), n=1))
+
+
+@functools.cache
+def _seed_states():
+    return jax.jit(jax.vmap(init, (0, None, None)), static_argnums=(1, 2))(
+        jax.random.split(jax.random.key(2), 3), CFG, SHAPE)
+
+
+@pytest.fixture()
+def memory():
+    return _memory()
+
+
+@pytest.fixture()
+def jit_update():
+    return _jit_update()
+
+
+def _leaves_zero(tree) -> bool:
+    return all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(tree))
+
+
+def test_gradient_routing(memory):
+    state = init(jax.random.key(1), CFG, SHAPE)
+    loss = learner.make_loss(CFG)
+    batch = make_batch(np.random.default_rng(1))
+
+    def grad_of(params, term):
+        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
+    td, tpg = jax.jit(lambda p: (grad_of(p, "td_loss"), grad_of(p, "tpg_loss")))(state.params)
+    assert _leaves_zero(td["extractor"]), "TD loss must not train W^k, W^v"
+    assert not _leaves_zero(td["encoder"]) and not _leaves_zero(td["q"])
+    assert _leaves_zero(tpg["encoder"]) and _leaves_zero(tpg["q"]), "TPG trains W^k, W^v only"
+    assert not _leaves_zero(tpg["extractor"]["w_k"])
+    assert not _leaves_zero(tpg["extractor"]["w_v"])
+
+
+def test_vmap_over_three_seeds_equals_three_single_seed_updates(memory, jit_update):
+    state = _seed_states()
+    # Per-seed hyperparameters are traced state: give each seed its own lr and γ.
+    state.opt_state.hyperparams["learning_rate"] = jnp.array([1e-3, 3e-4, 1e-4])
+    state.hparams["gamma"] = jnp.array([0.99, 0.9, 0.5])
+    mem = subgoals.broadcast_seeds(memory, 3)
+    mem = mem.replace(mask=mem.mask.at[1, ::2].set(False))
+    batch = make_batch(np.random.default_rng(2), lead=(3,))
+    vmapped = jax.jit(jax.vmap(learner.make_update(CFG), (0, 0, subgoals.seed_axes(mem))))
+    new, metrics = vmapped(state, batch, mem)
+    for s in range(3):
+        pick = lambda x, s=s: x[s]  # noqa: E731
+        one, one_metrics = jit_update(jax.tree.map(pick, state), jax.tree.map(pick, batch),
+                                      mem.replace(mask=mem.mask[s], cache=mem.cache[s]))
+        chex.assert_trees_all_close(jax.tree.map(pick, metrics), one_metrics,
+                                    rtol=1e-4, atol=1e-5)
+        chex.assert_trees_all_close(jax.tree.map(pick, new.params), one.params,
+                                    rtol=1e-4, atol=1e-6)
+
+
+def test_different_seed_keys_give_different_params():
+    states = _seed_states()
+    for leaf in jax.tree.leaves(states.params):
+        if float(jnp.abs(leaf).max()) > 0:  # biases start at zero everywhere
+            assert not np.allclose(leaf[0], leaf[1]) and not np.allclose(leaf[1], leaf[2])
+
+
+def test_update_traces_once_across_new_data_and_masks(memory, jit_update):
+    update = jit_update  # wrapped in chex.assert_max_traces(n=1)
+    state = init(jax.random.key(4), CFG, SHAPE)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        mem = memory.replace(mask=jnp.asarray(rng.random(40) < 0.5))
+        state, _ = update(state, make_batch(rng), mem)
+    assert int(state.step) == 3
+
+
+class UpdateJitTest(chex.TestCase):
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_jit_and_no_jit_agree(self):
+        mem, state = _memory(), init(jax.random.key(5), CFG, SHAPE)
+        batch = make_batch(np.random.default_rng(5))
+        new, metrics = self.variant(learner.make_update(CFG))(state, batch, mem)
+        ref, ref_metrics = _jit_update()(state, batch, mem)
+        chex.assert_trees_all_close(metrics, ref_metrics, rtol=1e-4, atol=1e-5)
+        chex.assert_trees_all_close(new.params, ref.params, rtol=1e-4, atol=1e-6)
+        self.assertEqual(set(metrics), set(learner.METRICS))
+
+
+def test_target_network_synced_by_period(memory, jit_update):
+    state = init(jax.random.key(6), CFG, SHAPE)  # target_period = 2
+    rng = np.random.default_rng(6)
+    s1, _ = jit_update(state, make_batch(rng), memory)
+    chex.assert_trees_all_close(s1.target_params, state.params)
+    assert not np.allclose(s1.params["encoder"]["params"]["dense"]["kernel"],
+                           state.params["encoder"]["params"]["dense"]["kernel"])
+    s2, _ = jit_update(s1, make_batch(rng), memory)
+    chex.assert_trees_all_close(s2.target_params, s2.params)
+
+
+@pytest.mark.parametrize("agent", ["dqn", "lfd"])
+def test_baselines_update(agent):
+    cfg = LearnerConfig(agent=agent, num_actions=A, n_step=N_STEP)
+    state = init(jax.random.key(7), cfg, SHAPE)
+    new, metrics = jax.jit(learner.make_update(cfg))(state, make_batch(np.random.default_rng(7)))
+    assert set(metrics) == set(learner.METRICS)
+    chex.assert_tree_all_finite((new.params, metrics))
+    assert "extractor" not in new.params
+    assert float(metrics["td_loss" if agent == "dqn" else "bc_loss"]) > 0
+
+
+def test_act_and_guidance_reward(memory):
+    state = init(jax.random.key(8), CFG, SHAPE)
+    act = jax.jit(learner.make_act(CFG))
+    obs = make_batch(np.random.default_rng(8)).obs
+    greedy, aux = act(state.params, memory, obs[0], jax.random.key(9), 0.0)
+    assert int(greedy) == int(jnp.argmax(aux["q"]))
+    chex.assert_shape([aux["phi"], aux["g"], aux["q"]], [(64,), (8,), (A,)])
+    keys = jax.random.split(jax.random.key(10), 40)
+    random = {int(act(state.params, memory, obs[0], k, 1.0)[0]) for k in keys}
+    assert random == set(range(A))
+    _, aux_t = act(state.params, memory, obs[1], jax.random.key(11), 0.0)
+    r = learner.guidance_reward(state.params, aux["phi"], aux_t["phi"], aux["g"])
+    assert -1.0 <= float(r) <= 1.0
+    dqn = LearnerConfig(agent="dqn", num_actions=A)
+    dqn_params = init(jax.random.key(12), dqn, SHAPE).params
+    _, dqn_aux = jax.jit(learner.make_act(dqn))(dqn_params, None, obs[0], jax.random.key(13), 0.)
+    chex.assert_trees_all_close(dqn_aux["g"], jnp.zeros(8))
+    assert float(learner.guidance_reward(dqn_params, aux["phi"], aux_t["phi"], aux["g"])) == 0.
+
+
+def _two_action_problem(rng, batch):
+    """Frames bright on the left or the right; action 0 pays on the left, 1 on the right."""
+    side = rng.integers(0, 2, batch)
+    obs = rng.integers(0, 40, (batch, *SHAPE), dtype=np.uint8)
+    left = np.arange(SHAPE[1]) < SHAPE[1] // 2  # [W]
+    bright = (side[:, None] == 0) == left[None, :]  # [B, W]
+    obs[bright[:, None, :, None].repeat(SHAPE[0], 1)] = 220
+    action = rng.integers(0, 2, batch).astype(np.int32)
+    reward = np.zeros((batch, N_STEP), np.float32)
+    reward[:, 0] = (action == side).astype(np.float32)
+    term = np.zeros((batch, N_STEP), np.float32)
+    term[:, 0] = 1.0  # one-step episodes: the target is the reward
+    zeros = np.zeros_like(reward)
+    return Batch(obs, action, obs, reward, zeros, term, zeros, obs)
+
+
+def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
+    rng = np.random.default_rng(9)
+    state = init(jax.random.key(14), CFG, SHAPE)
+    expert = _two_action_problem(rng, 41)
+    mem = subgoals.make_memory(expert.obs, np.stack([np.arange(40), np.arange(1, 41)], 1))
+    mem = jax.jit(learner.make_refresh(CFG))(state.params, mem)
+    history = []
+    for _ in range(300):
+        state, metrics = jit_update(state, _two_action_problem(rng, B), mem)
+        history.append(metrics["td_loss"])
+    history = np.asarray(jax.device_get(history))
+    assert np.isfinite(history).all()
+    first, last = history[:20].mean(), history[-30:].mean()
+    assert last * 10 <= first, f"TD loss {first:.4f} → {last:.4f}: less than 10× lower"
