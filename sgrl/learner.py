@@ -40,6 +40,30 @@ METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
 sg = jax.lax.stop_gradient
 
 
+_COMPILER_OPTIONS = {
+    # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
+    # default YNN kernels for the weight gradients of the update; YNN is best for
+    # batch-1 acting and the forward-only refresh.
+    "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    "act": {},
+    "refresh": {},
+}
+
+
+def compiler_options(kind: str = "update") -> dict:
+    """Per-jit XLA options for ``jax.jit(..., compiler_options=...)`` on a CPU backend.
+
+    Args:
+      kind: "update", "act" or "refresh".
+
+    Returns:
+      A fresh dict (empty off CPU, where these options do not apply).
+    """
+    if jax.default_backend() != "cpu":
+        return {}
+    return dict(_COMPILER_OPTIONS[kind])
+
+
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
     """Static settings of the learner (hashable: safe to close over in jit)."""
@@ -74,9 +98,10 @@ class LearnerConfig:
     """Huber δ of the TD loss; None gives the squared loss."""
     eps: float = subgoals.EPS
     """Norms below this count as zero (g = 0, cos = 0)."""
-    encoder_impl: str = "patches"
-    """Encoder formulation in update: "patches" (matmuls, fast under seed-vmap) or "conv"."""
-    act_impl: str = "patches"
+    encoder_impl: str = "seed"
+    """Encoder formulation in update (see ``sgrl.networks.Encoder``): "seed" (one XLA
+    convolution per seed under vmap), "patches" (im2col matmuls) or "conv" (reference)."""
+    act_impl: str = "seed"
     """Encoder formulation in act and refresh."""
 
 

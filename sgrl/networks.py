@@ -33,21 +33,130 @@ def _same_pads(k: int) -> tuple[int, int]:
     return (k - 1) // 2, k - 1 - (k - 1) // 2
 
 
-def conv_patches(x: jax.Array, kh: int, kw: int) -> jax.Array:
+def conv_patches(x: jax.Array, kh: int, kw: int, flip: bool = False) -> jax.Array:
     """im2col by shifted slices (no FLOPs, unlike ``conv_general_dilated_patches``).
 
     Args:
       x: f32[B, H, W, C].
       kh, kw: kernel size.
+      flip: swap the SAME pads' sides (for the input gradient, a correlation
+        with the flipped kernel).
 
     Returns:
       f32[B, H, W, kh*kw*C], ordered (i, j, c) like ``kernel.reshape(-1, F)``
       for a kernel of shape [kh, kw, C, F].
     """
     _, h, w, _ = x.shape
-    xp = jnp.pad(x, ((0, 0), _same_pads(kh), _same_pads(kw), (0, 0)))
+    ph, pw = _same_pads(kh), _same_pads(kw)
+    if flip:
+        ph, pw = ph[::-1], pw[::-1]
+    xp = jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
     cols = [xp[:, i:i + h, j:j + w, :] for i in range(kh) for j in range(kw)]
     return jnp.concatenate(cols, axis=-1)
+
+
+_DIMS = ("NHWC", "HWIO", "NHWC")
+
+
+def _lax_conv(x, kernel):
+    return lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=_DIMS)
+
+
+def _per_seed(f, fold: bool):
+    """Wraps ``f`` so that ``jax.vmap`` runs it once per vmapped index (unrolled).
+
+    A vmap over per-seed weights would otherwise turn a convolution into a
+    grouped convolution, which XLA's CPU backend runs several times slower
+    than the same convolutions one after another. With ``fold``, a vmap whose
+    second argument (the weights) is not batched folds the vmapped axis into
+    the convolution's batch instead (one big convolution, not a loop).
+    """
+    f = jax.custom_batching.custom_vmap(f)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *args):
+        if fold and in_batched[0] and not in_batched[1] and not any(in_batched[2:]):
+            x = args[0]
+            y = f(x.reshape(-1, *x.shape[2:]), *args[1:])
+            return y.reshape(axis_size, -1, *y.shape[1:]), True
+        pick = [(lambda a, i: a[i]) if b else (lambda a, i: a) for b in in_batched]
+        outs = [f(*[p(a, i) for p, a in zip(pick, args, strict=True)])
+                for i in range(axis_size)]
+        return jnp.stack(outs), True
+
+    return f
+
+
+_conv_fwd = _per_seed(_lax_conv, fold=True)
+_conv_dx = _per_seed(  # (dy, kernel, x) → dx
+    lambda dy, k, x: jax.vjp(lambda x: _lax_conv(x, k), x)[1](dy)[0], fold=True)
+_conv_dw = _per_seed(  # (x, dy, kernel) → dkernel
+    lambda x, dy, k: jax.vjp(lambda k: _lax_conv(x, k), k)[1](dy)[0], fold=False)
+
+
+@jax.custom_vjp
+def seed_conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """SAME stride-1 ``lax`` convolution whose seed-vmap runs one convolution per seed.
+
+    Forward, input gradient and weight gradient are each a plain convolution
+    (XLA's CPU convolution kernels), so ``jax.vmap`` over per-seed (x, kernel)
+    never produces a grouped convolution.
+
+    Args:
+      x: f32[B, H, W, C]; kernel: f32[kh, kw, C, F].
+
+    Returns:
+      f32[B, H, W, F] (no bias).
+    """
+    return _conv_fwd(x, kernel)
+
+
+def _seed_conv_bwd(res, dy):
+    x, kernel = res
+    return _conv_dx(dy, kernel, x), _conv_dw(x, dy, kernel)
+
+
+seed_conv.defvjp(lambda x, k: (_conv_fwd(x, k), (x, k)), _seed_conv_bwd)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def patch_conv(x: jax.Array, kernel: jax.Array, kh: int, kw: int) -> jax.Array:
+    """SAME stride-1 convolution as im2col + one matmul, with a matmul-only VJP.
+
+    The seed axis of a vmap over (x, kernel) becomes a batch dimension of each
+    ``dot_general``. The VJP keeps the forward patches for the weight gradient
+    and computes the input gradient as im2col of the output gradient times the
+    flipped kernel (contraction over kh·kw·F, not F), instead of letting JAX
+    transpose the im2col (a K=F matmul and kh·kw strided scatters).
+
+    Args:
+      x: f32[B, H, W, C]; kernel: f32[kh, kw, C, F].
+
+    Returns:
+      f32[B, H, W, F] (no bias).
+    """
+    return _patch_conv_fwd(x, kernel, kh, kw)[0]
+
+
+def _patch_conv_fwd(x, kernel, kh, kw):
+    patches = conv_patches(x, kh, kw)  # [B, H, W, kh*kw*C]
+    return patches @ kernel.reshape(-1, kernel.shape[-1]), (patches, kernel)
+
+
+def _patch_conv_bwd(kh, kw, res, dy):
+    patches, kernel = res
+    # XLA transposes the left operand of this contraction: let that be the smaller one.
+    if patches.shape[-1] <= dy.shape[-1]:
+        dw = jnp.einsum("bhwk,bhwf->kf", patches, dy)
+    else:
+        dw = jnp.einsum("bhwf,bhwk->fk", dy, patches).T
+    dw = dw.reshape(kernel.shape)
+    flipped = jnp.swapaxes(kernel[::-1, ::-1], 2, 3)  # [kh, kw, F, C]
+    dx = conv_patches(dy, kh, kw, flip=True) @ flipped.reshape(-1, kernel.shape[2])
+    return dx, dw
+
+
+patch_conv.defvjp(_patch_conv_fwd, _patch_conv_bwd)
 
 
 def _pool_views(x: jax.Array, axis: int) -> list[jax.Array]:
@@ -72,15 +181,17 @@ def _max_pool_1d_fwd(x, axis):
 
 def _max_pool_1d_bwd(axis, res, g):
     arg, n = res
-    n_out = g.shape[axis]
-    dx = None
-    for k in range(POOL_WINDOW):
-        config = [(0, 0, 0)] * g.ndim
-        # Interior padding puts tap k of output i back at input 2i + k.
-        config[axis] = (k, n - k - POOL_STRIDE * (n_out - 1) - 1, POOL_STRIDE - 1)
-        part = lax.pad(jnp.where(arg == k, g, 0).astype(g.dtype), jnp.zeros((), g.dtype), config)
-        dx = part if dx is None else dx + part
-    return (dx,)
+    taps = [jnp.where(arg == k, g, 0).astype(g.dtype) for k in range(POOL_WINDOW)]
+    pad = lambda x, lo, hi: lax.pad(  # noqa: E731
+        x, jnp.zeros((), g.dtype), [(lo, hi, 0) if a == axis else (0, 0, 0)
+                                    for a in range(g.ndim)])
+    # Input 2i gets tap 0 of window i and tap 2 of window i−1; input 2i+1 gets tap 1
+    # of window i. Interleaving the two is one reshape, with no strided scatter.
+    even = pad(taps[0], 0, 1) + pad(taps[2], 1, 0)  # [.., n_out + 1, ..]
+    odd = pad(taps[1], 0, 1)
+    dx = jnp.stack([even, odd], axis=axis + 1)
+    dx = dx.reshape(*g.shape[:axis], -1, *g.shape[axis + 1:])
+    return (lax.slice_in_dim(dx, 0, n, axis=axis),)
 
 
 _max_pool_1d.defvjp(_max_pool_1d_fwd, _max_pool_1d_bwd)
@@ -100,30 +211,48 @@ def max_pool(x: jax.Array) -> jax.Array:
     return _max_pool_1d(_max_pool_1d(x, 1), 2)
 
 
-class Conv(nn.Module):
-    """A stride-1 SAME convolution with a [kh, kw, C, F] kernel; see module docstring."""
+IMPLS = {"seed": ("seed", "custom"), "patches": ("patches", "custom"), "conv": ("lax", "flax")}
+"""Encoder formulations by name → (convolution, pool); "conv+custom" etc. also parse."""
+
+
+def _parse_impl(impl: str) -> tuple[str, str]:
+    conv, pool = IMPLS.get(impl) or tuple(impl.split("+"))
+    if conv not in ("seed", "patches", "patches_ad", "lax") or pool not in ("custom", "flax"):
+        raise ValueError(f"unknown encoder impl {impl!r}")
+    return conv, pool
+
+
+class ConvBlock(nn.Module):
+    """conv (SAME, stride 1) → ReLU → max-pool 3×3/2, with a [kh, kw, C, F] kernel.
+
+    With the custom pool the block computes ReLU(pool(conv(x)) + b), the same
+    function (max commutes with a per-channel bias and with ReLU), with the
+    bias and ReLU on a 4× smaller tensor.
+    """
 
     features: int
-    kernel_size: tuple[int, int]
+    kernel_size: int
     impl: str = "patches"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kh, kw = self.kernel_size
-        c = x.shape[-1]
-        kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (kh, kw, c, self.features)
-        )
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        if self.impl == "conv":
+        conv, pool = _parse_impl(self.impl)
+        kernel = kernel.astype(x.dtype)
+        if conv == "lax":
             y = lax.conv_general_dilated(
-                x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
-            )
-        elif self.impl == "patches":
-            y = conv_patches(x, kh, kw) @ kernel.reshape(kh * kw * c, self.features)
-        else:
-            raise ValueError(f"unknown encoder impl {self.impl!r}")
-        return y + bias
+                x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        elif conv == "seed":
+            y = seed_conv(x, kernel)
+        elif conv == "patches":
+            y = patch_conv(x, kernel, k, k)
+        else:  # "patches_ad": the same im2col, differentiated by JAX
+            y = conv_patches(x, k, k) @ kernel.reshape(k * k * c, self.features)
+        if pool == "custom":
+            return nn.relu(max_pool(y) + bias.astype(y.dtype))
+        return nn.max_pool(nn.relu(y + bias.astype(y.dtype)), (3, 3), (2, 2))
 
 
 class Encoder(nn.Module):
@@ -131,7 +260,9 @@ class Encoder(nn.Module):
 
     Attributes:
       hidden: H, the width of the dense layer (64 in the paper).
-      impl: "patches" (matmul formulation, fast under seed-vmap) or "conv".
+      impl: "patches" (matmul formulation, fast under seed-vmap), "conv"
+        (lax.conv + nn.max_pool, the reference), or "<conv>+<pool>" with conv in
+        {patches, patches_ad, lax} and pool in {custom, flax}.
       dtype: compute dtype of the convolutions (parameters stay f32).
     """
 
@@ -146,8 +277,7 @@ class Encoder(nn.Module):
         """Args: obs u8[B, h, w, 1] (any h, w ≥ 15). Returns: f32[B, H], ReLU'd."""
         x = obs.astype(self.dtype) / 255.0
         for i, (ch, k) in enumerate(zip(self.channels, self.kernels, strict=True)):
-            x = nn.relu(Conv(ch, (k, k), self.impl, name=f"conv{i}")(x)).astype(self.dtype)
-            x = max_pool(x) if self.impl == "patches" else nn.max_pool(x, (3, 3), (2, 2))
+            x = ConvBlock(ch, k, self.impl, name=f"conv{i}")(x)
         x = x.reshape(x.shape[0], -1).astype(jnp.float32)
         return nn.relu(nn.Dense(self.hidden, name="dense")(x))
 

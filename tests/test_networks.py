@@ -32,13 +32,14 @@ def test_encoder_has_the_papers_four_layers(full_size):
     assert float(phi.min()) >= 0.0  # ReLU after the dense layer too
 
 
-def test_patches_equal_lax_conv_forward_and_gradient(full_size):
+@pytest.mark.parametrize("impl", ["seed", "patches"])
+def test_fast_formulations_equal_lax_conv_forward_and_gradient(full_size, impl):
     obs, params = full_size
 
     def f(impl):
         return jax.jit(jax.value_and_grad(
             lambda p: jnp.sum(networks.Encoder(impl=impl).apply(p, obs) ** 2)))
-    (v_patch, g_patch), (v_conv, g_conv) = f("patches")(params), f("conv")(params)
+    (v_patch, g_patch), (v_conv, g_conv) = f(impl)(params), f("conv")(params)
     chex.assert_trees_all_close(v_patch, v_conv, rtol=1e-4)
     chex.assert_trees_all_close(g_patch, g_conv, rtol=2e-3, atol=1e-5)
 
@@ -67,15 +68,21 @@ def test_conv_patches_ordering_matches_kernel_layout():
     chex.assert_trees_all_close(ours, ref, rtol=1e-5, atol=1e-5)
 
 
-def test_seed_vmap_of_patches_equals_per_seed():
-    obs = jax.random.randint(jax.random.key(6), (3, 16, 16, 1), 0, 256).astype(jnp.uint8)
-    enc = networks.Encoder()
-    params = jax.jit(jax.vmap(enc.init, (0, None)))(jax.random.split(jax.random.key(7), 2), obs)
-    stacked = jax.jit(jax.vmap(enc.apply, (0, None)))(params, obs)
-    apply = jax.jit(enc.apply)
+@pytest.mark.parametrize("impl", ["seed", "patches"])
+def test_seed_vmap_equals_per_seed_without_grouped_convolutions(impl):
+    obs = jax.random.randint(jax.random.key(6), (2, 3, 16, 16, 1), 0, 256).astype(jnp.uint8)
+    enc = networks.Encoder(impl=impl)
+    params = jax.jit(jax.vmap(enc.init))(jax.random.split(jax.random.key(7), 2), obs)
+    loss = lambda p, o: jnp.sum(enc.apply(p, o) ** 2)  # noqa: E731
+    stacked = jax.jit(jax.vmap(jax.value_and_grad(loss)))
+    assert "feature_group_count" not in stacked.lower(params, obs).compile().as_text()
+    value, grad = stacked(params, obs)
+    single = jax.jit(jax.value_and_grad(loss))
     for s in range(2):
-        one = apply(jax.tree.map(lambda x, s=s: x[s], params), obs)
-        chex.assert_trees_all_close(stacked[s], one, rtol=1e-5, atol=1e-6)
+        pick = lambda x, s=s: x[s]  # noqa: E731
+        one = single(jax.tree.map(pick, params), obs[s])
+        chex.assert_trees_all_close((value[s], jax.tree.map(pick, grad)), one,
+                                    rtol=1e-4, atol=1e-5)
 
 
 def test_factorized_q_is_g_w_phi_plus_b():

@@ -1,0 +1,252 @@
+"""`make bench` (learner part): update, act, refresh and top-k speed, in one run.
+
+Every number is a median over repeated timed calls after compilation; ratios are
+formed from numbers measured in this same run, so they compare like with like
+on a noisy shared CPU.
+
+    python -m experiments.bench learner          # the whole table
+    python -m experiments.bench_learner --quick  # fewer repetitions
+"""
+
+import statistics
+import sys
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgrl import learner, subgoals
+
+B, N_PAIRS, SHAPE, N_STEP, A = 64, 10_000, (80, 80, 1), 5, 4
+REPS = 5
+
+
+def timeit(fn, *args, reps: int | None = None, warmup: int = 1) -> float:
+    """Median seconds of ``fn(*args)`` (blocking) over ``reps`` calls after ``warmup``."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(reps or REPS):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def make_batch(rng, lead=()) -> learner.Batch:
+    def u8():
+        return rng.integers(0, 256, (*lead, B, *SHAPE), dtype=np.uint8)
+    f32 = np.zeros((*lead, B, N_STEP), np.float32)
+    return learner.Batch(u8(), rng.integers(0, A, (*lead, B)).astype(np.int32), u8(),
+                         f32 + 1.0, f32, f32, f32, u8())
+
+
+def make_memory(rng, cfg) -> subgoals.Memory:
+    frames = rng.integers(0, 256, (N_PAIRS + 1, *SHAPE), dtype=np.uint8)
+    mem = subgoals.make_memory(frames, np.stack([np.arange(N_PAIRS), np.arange(1, N_PAIRS + 1)], 1))
+    return mem.replace(cache=jnp.asarray(rng.random((N_PAIRS + 1, cfg.hidden), np.float32)))
+
+
+def update_time(cfg, options, rng, memory, seeds: int = 0) -> float:
+    """Seconds per call of the jitted update (``seeds`` > 0: vmapped over that many)."""
+    if seeds:
+        state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
+            jax.random.split(jax.random.key(0), seeds))
+        memory = subgoals.broadcast_seeds(memory, seeds)
+        fn = jax.vmap(learner.make_update(cfg), (0, 0, subgoals.seed_axes(memory)))
+        batch = make_batch(rng, (seeds,))
+    else:
+        state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0))
+        fn, batch = learner.make_update(cfg), make_batch(rng)
+    update = jax.jit(fn, donate_argnums=0, compiler_options=options)
+    box = [state]
+
+    def step():
+        box[0], metrics = update(box[0], batch, memory)
+        return metrics
+    return timeit(step, warmup=2)
+
+
+def in_turn_time(cfg, options, rng, memory, seeds: int) -> float:
+    """Seconds for ``seeds`` single-seed updates one after another (one jitted update)."""
+    update = jax.jit(learner.make_update(cfg), donate_argnums=0, compiler_options=options)
+    states = [jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(s)) for s in range(seeds)]
+    batches = [make_batch(rng) for _ in range(seeds)]
+
+    def step():
+        for s in range(seeds):
+            states[s], _ = update(states[s], batches[s], memory)
+        return states
+    return timeit(step, warmup=1)
+
+
+def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
+    """FLOPs of one dqn update counted from the layer shapes (2 per multiply-add).
+
+    Forward on s_t, its backward (weight gradients everywhere, input gradients
+    for all layers but the first), and a forward of the target network on
+    s_{t+n}: each conv/dense costs 2·B·(outputs)·(fan-in) per pass. Pools,
+    ReLUs and the optimizer are not counted (memory-bound, < 1%).
+    """
+    h, w = obs_hw
+    layers = []  # (multiply-adds per example, needs input gradient)
+    c_in = 1
+    for i, (ch, k) in enumerate(zip((32, 32, 64), (5, 3, 2), strict=True)):
+        layers.append((h * w * ch * k * k * c_in, i > 0))
+        h, w, c_in = (h - 3) // 2 + 1, (w - 3) // 2 + 1, ch
+    layers.append((h * w * c_in * cfg.hidden, True))
+    layers.append((cfg.hidden * cfg.num_actions, True))
+    fwd = sum(m for m, _ in layers)
+    bwd = sum(m * (2 if dx else 1) for m, dx in layers)
+    return 2.0 * B * (2 * fwd + bwd)
+
+
+def peak_matmul(n: int = 2048) -> float:
+    """FLOP/s of a large jitted fp32 matmul (2n³ FLOPs)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    return 2 * n**3 / timeit(f, a, reps=max(REPS, 5))
+
+
+def act_latency(cfg, options, rng, memory) -> float:
+    """Seconds of one batch-1 jitted act (ε = 0.05)."""
+    state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(1))
+    act = jax.jit(learner.make_act(cfg), compiler_options=options)
+    obs = rng.integers(0, 256, SHAPE, dtype=np.uint8)
+    keys = iter(jax.random.split(jax.random.key(2), 1000))
+    return timeit(lambda: act(state.params, memory, obs, next(keys), 0.05), reps=50, warmup=3)
+
+
+def refresh_time(cfg, options, rng, memory, chunk_size: int) -> float:
+    """Seconds to re-encode every frame of a 10,000-pair memory."""
+    params = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(3)).params
+    refresh = jax.jit(learner.make_refresh(cfg, chunk_size), compiler_options=options)
+    return timeit(refresh, params, memory, reps=2, warmup=1)
+
+
+def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> tuple[float, float]:
+    """(exact lax.top_k, lax.approx_max_k) seconds for ``queries`` queries over n keys."""
+    q = jax.random.normal(jax.random.key(4), (queries, dim))
+    keys = jax.random.normal(jax.random.key(5), (n, dim))
+    mask = jnp.ones(n, bool)
+    scores = lambda q, keys, mask: jnp.where(mask, q @ keys.T, -jnp.inf)  # noqa: E731
+    exact = jax.jit(lambda *a: jax.lax.top_k(scores(*a), k))
+    approx = jax.jit(lambda *a: jax.lax.approx_max_k(scores(*a), k, recall_target=0.95))
+    return timeit(exact, q, keys, mask, reps=20), timeit(approx, q, keys, mask, reps=20)
+
+
+EIGEN_CONV = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+OPTIONS = {
+    "default": None,
+    "eigen-conv": EIGEN_CONV,
+    "no-ynn": {"xla_cpu_experimental_ynn_fusion_type": ""},
+    "eigen-conv+fast-math": {**EIGEN_CONV, "xla_cpu_enable_fast_math": True},
+    "eigen-conv+vec512": {**EIGEN_CONV, "xla_cpu_prefer_vector_width": 512},
+}
+IMPLS = ("conv", "lax+custom", "seed", "patches")
+
+
+def row(name: str, value: float, unit: str, note: str = "") -> None:
+    print(f"| {name:<52} | {value:>10.3f} | {unit:<14} | {note}", flush=True)
+
+
+def bench_update_grid(rng, memory):
+    """dqn updates/s for every encoder formulation × XLA option set; returns the table."""
+    table = {}
+    for impl in IMPLS:
+        for opt in ("default", "eigen-conv"):
+            cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
+            table[impl, opt] = update_time(cfg, OPTIONS[opt], rng, memory)
+            row(f"dqn update, encoder={impl}, xla={opt}", 1 / table[impl, opt], "updates/s")
+    best_impl = min(("seed", "patches"), key=lambda i: min(table[i, o] for o in
+                                                           ("default", "eigen-conv")))
+    for opt in ("no-ynn", "eigen-conv+fast-math", "eigen-conv+vec512"):
+        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=best_impl)
+        table[best_impl, opt] = update_time(cfg, OPTIONS[opt], rng, memory)
+        row(f"dqn update, encoder={best_impl}, xla={opt}", 1 / table[best_impl, opt],
+            "updates/s")
+    return table
+
+
+def bench_defaults(rng, memory, peak):
+    """The configuration sgrl uses: updates/s, FLOP/s, act, refresh; returns key times."""
+    opts = learner.compiler_options("update")
+    dqn = learner.LearnerConfig(agent="dqn", num_actions=A)
+    ours = learner.LearnerConfig(agent="ours", num_actions=A)
+    t_dqn = update_time(dqn, opts, rng, memory)
+    t_ours = update_time(ours, opts, rng, memory)
+    row("dqn update (sgrl default)", 1 / t_dqn, "updates/s", f"encoder={dqn.encoder_impl}")
+    row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s")
+    flops = update_flops(dqn)
+    achieved = flops / t_dqn
+    row("dqn update FLOPs (from layer shapes)", flops / 1e9, "GFLOP")
+    row("dqn update achieved", achieved / 1e9, "GFLOP/s", f"{achieved / peak:.1%} of peak")
+    for agent in ("ours", "dqn"):
+        cfg = learner.LearnerConfig(agent=agent, num_actions=A)
+        for impl, opt in (("seed", "act"), ("seed", "update"), ("patches", "act")):
+            cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
+            t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
+            row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
+    t_refresh = {}
+    for chunk in (256, 1024):
+        t_refresh[chunk] = refresh_time(ours, learner.compiler_options("refresh"), rng,
+                                        memory, chunk)
+        row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}", t_refresh[chunk], "s",
+            f"= {t_refresh[chunk] / t_ours:.1f} ours updates")
+    t_refresh["eigen"] = refresh_time(ours, opts, rng, memory, 256)
+    row("refresh, chunk 256, xla=update options", t_refresh["eigen"], "s",
+        f"= {t_refresh['eigen'] / t_ours:.1f} ours updates")
+    return t_dqn, t_ours, achieved, min(t_refresh.values())
+
+
+def bench_seeds(rng, memory):
+    """Seed-updates/s for S = 1, 2, 5 vmapped vs in turn; returns {S: (vmap, turn)}."""
+    opts = learner.compiler_options("update")
+    out = {}
+    for impl, seeds in (("seed", (1, 2, 5)), ("patches", (5,)), ("lax+custom", (2,))):
+        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
+        for s in seeds:
+            t_vmap = update_time(cfg, opts, rng, memory, seeds=s)
+            t_turn = in_turn_time(cfg, opts, rng, memory, s)
+            row(f"{s} seeds, encoder={impl}: vmapped", s / t_vmap, "seed-updates/s")
+            row(f"{s} seeds, encoder={impl}: in turn", s / t_turn, "seed-updates/s",
+                f"vmapped/in-turn = {t_turn / t_vmap:.2f}")
+            if impl == "seed":
+                out[s] = (t_vmap, t_turn)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    global REPS
+    argv = sys.argv[1:] if argv is None else argv
+    REPS = 3 if "--quick" in argv else REPS
+    rng = np.random.default_rng(0)
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, "
+          f"{jax.device_count()} device(s), batch {B}, frames {SHAPE}; median of {REPS}")
+    print(f"| {'measurement':<52} | {'value':>10} | {'unit':<14} | note")
+    memory = make_memory(rng, learner.LearnerConfig())
+    peak = peak_matmul()
+    row("fp32 matmul 2048×2048 (jitted)", peak / 1e9, "GFLOP/s", "peak reference")
+    if "--no-grid" not in argv:
+        bench_update_grid(rng, memory)
+    t_dqn, t_ours, achieved, t_refresh = bench_defaults(rng, memory, peak)
+    for n in (10_000, 100_000):
+        exact, approx = top_k_times(n)
+        row(f"top-5 of N={n}, 64 queries × 16: lax.top_k", exact * 1e3, "ms")
+        row(f"top-5 of N={n}, 64 queries × 16: lax.approx_max_k", approx * 1e3, "ms")
+    seeds = bench_seeds(rng, memory)
+    t_vmap5, t_turn5 = seeds[5]
+    print("\ntargets (ratios from this run):")
+    for name, ok, value in [
+        ("ours update ≤ 1.25 × dqn update", t_ours <= 1.25 * t_dqn, t_ours / t_dqn),
+        ("dqn update ≥ 50% of peak fp32", achieved >= 0.5 * peak, achieved / peak),
+        ("refresh (10k pairs) ≤ 20 ours updates", t_refresh <= 20 * t_ours, t_refresh / t_ours),
+        ("5 seeds vmapped ≥ 5 in turn", t_vmap5 <= t_turn5, t_turn5 / t_vmap5),
+    ]:
+        print(f"  [{'met' if ok else 'NOT met'}] {name}: {value:.2f}")
+
+
+if __name__ == "__main__":
+    main()
