@@ -8,9 +8,12 @@ TASK   ?= basic
 SEEDS  ?= 1
 AGENT  ?= ours
 PRESET ?= cpu
+PROFILE ?= paper
 EXPERT ?= scripted
 RUN    ?=
 ARGS   ?=
+EXPERT_FILE := data/experts/$(TASK)-$(PROFILE)-$(EXPERT).npz
+RUN_DIR := $(if $(RUN),$(RUN),runs/$(TASK)-$(AGENT)-$(PRESET)-s$(SEEDS))
 
 .PHONY: install test test-fast bench exp expert lint clean
 
@@ -30,6 +33,18 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench $(ARGS)
+
+# Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN.
+exp: $(STAMP) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
+	$(PY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
+	  --seeds $(SEEDS) --expert $(EXPERT_FILE) --run-dir $(RUN_DIR) $(ARGS)
+
+# Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
+expert: $(STAMP)
+	$(PY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
+
+$(EXPERT_FILE): | $(STAMP)
+	$(PY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

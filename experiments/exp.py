@@ -30,7 +30,7 @@ def parse(argv: list[str]) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sgrl.train import RunError, train
+    from sgrl.train import RunError, Stopped, train
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, RunError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except Stopped as e:
+        print(f"sgrl: {e}", file=sys.stderr)
+        return 128 + e.signum
     return 0
 
 

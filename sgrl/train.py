@@ -44,6 +44,15 @@ class RunError(RuntimeError):
     """The run cannot start or continue; the message says why and what to do."""
 
 
+class Stopped(Exception):
+    """SIGINT or SIGTERM stopped the run after it saved a checkpoint; `signum` says which."""
+
+    def __init__(self, signum: int, step: int):
+        super().__init__(f"stopped by signal {signum} at step {step}; checkpoint saved. "
+                         "Run the same command to resume.")
+        self.signum = signum
+
+
 # --------------------------------------------------------------------------- set-up
 def prepare_run_dir(cfg: Config) -> bool:
     """Creates the run directory or checks that it belongs to this config.
@@ -121,7 +130,7 @@ class Learner:
         axes = subgoals.seed_axes(memory)
         self.uses_memory = lcfg.agent == "ours"
         self.update = jax.jit(jax.vmap(L.make_update(lcfg), in_axes=(0, 0, axes)),
-                              donate_argnums=0)
+                              donate_argnums=0, compiler_options=L.compiler_options("update"))
         act = L.make_act(lcfg)
 
         def act_all(params, memory, obs, base_keys, counter, epsilon):
@@ -129,12 +138,13 @@ class Learner:
             return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys,
                                                                   epsilon)
 
-        self.act = jax.jit(act_all)
+        self.act = jax.jit(act_all, compiler_options=L.compiler_options("act"))
         enc = L.encoder(lcfg, lcfg.act_impl)
         self.encode = jax.jit(jax.vmap(lambda p, o: enc.apply(p["encoder"], o[None])[0]))
         self.guidance = jax.jit(jax.vmap(L.guidance_reward))
         self.refresh = jax.jit(jax.vmap(L.make_refresh(lcfg), in_axes=(0, axes),
-                                        out_axes=axes))
+                                        out_axes=axes),
+                               compiler_options=L.compiler_options("refresh"))
 
 
 def epsilon(cfg: Config, epoch: int) -> float:
@@ -150,6 +160,9 @@ class Run:
         from sgrl import envs
 
         self.cfg = cfg
+        # Everything that can refuse the run comes before the run directory is touched.
+        self.memory, self.expert_actions = load_memory(cfg, [cfg.seed + i for i in
+                                                             range(cfg.seeds)])
         self.resume = prepare_run_dir(cfg)
         self.run_dir = Path(cfg.run_dir)
         self.seeds = [cfg.seed + i for i in range(cfg.seeds)]
@@ -162,7 +175,6 @@ class Run:
                            for r in self.eval_envs.rngs]
         self.obs_shape = self.train_envs.obs.shape[1:]
         self.lcfg = learner_config(cfg, int(self.train_envs.envs[0].action_space.n))
-        self.memory, self.expert_actions = load_memory(cfg, self.seeds)
         self.learner = Learner(self.lcfg, self.memory)
         self.replay = Replay(cfg.seeds, cfg.replay_capacity, self.obs_shape, cfg.n_step,
                              self.seeds)
@@ -414,12 +426,12 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                            f"{np.mean([m['eval_return_mean'] for m in lines]):.2f}")
                 if (epoch + 1) % cfg.checkpoint_every == 0 or run.t == total:
                     run.save()
-        if run.stop_signal is not None:
-            run.save()
-            print(f"sgrl: stopped by signal {run.stop_signal} at step {run.t}; checkpoint "
-                  f"saved. Run the same command to resume.", file=sys.stderr)
         _restore_signals(handlers)
         board.close()
+        if run.stop_signal is not None:
+            if run.t not in run.checkpointer.steps():  # (a stop right after an epoch's save)
+                run.save()
+            raise Stopped(run.stop_signal, run.t)
         return run.state.params, log.lines
     finally:
         run.close()

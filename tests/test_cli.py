@@ -1,0 +1,46 @@
+"""The command line: bad input gets a clear message and status 2, before anything is written."""
+
+from pathlib import Path
+
+import pytest
+
+from experiments import exp
+from sgrl.config import Config, ConfigError, preset, resolve
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["nosuch"], "unknown preset 'nosuch'; choose one of paper, cpu, smoke"),
+    (["smoke", "--task", "doom3"], "unknown task"),
+    (["smoke", "--agent", "ppo"], "unknown agent 'ppo'; choose one of ours, dqn, lfd"),
+    (["smoke", "--profile", "gym"], "unknown profile"),
+    (["smoke", "--lr", "-0.1"], "--lr must be > 0"),
+    (["smoke", "--seeds", "0"], "--seeds must be >= 1"),
+    (["smoke", "--batch-size", "512"], "--batch-size must not exceed replay_capacity (256)"),
+    (["smoke", "--eps-decay", "1.5"], "--eps-decay must lie in (0, 1]"),
+    (["smoke", "--expert", "/nonexistent/x.npz"], "make expert TASK=basic"),
+])
+def test_bad_input_exits_2_with_a_message_and_writes_nothing(argv, message, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert exp.main([*argv, "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert "Traceback" not in err
+    assert not run.exists()
+
+
+def test_resolve_fills_task_defaults_and_variants():
+    cfg = resolve(Config(task="DoomCorridor", agent="ours-half-data"))
+    assert (cfg.task, cfg.lr, cfg.target_period, cfg.replay_capacity) == (
+        "corridor", 5e-4, 1000, 30_000)
+    assert cfg.memory_keep == 0.5 and cfg.run_dir == "runs/corridor-ours-half-data-paper"
+    assert resolve(Config(agent="ours-no-guidance")).beta == 0.0
+    assert resolve(preset("smoke")).target_period == 10
+    with pytest.raises(ConfigError, match="--keep-checkpoints must be >= 2"):
+        resolve(Config(keep_checkpoints=1))
+
+
+def test_readme_shows_the_api_example_that_the_tests_run():
+    example = (ROOT / "docs" / "api_example.py").read_text()
+    assert example in (ROOT / "README.md").read_text()

@@ -1,0 +1,163 @@
+"""End-to-end `smoke` runs of the real trainer: outputs, exact resume after SIGKILL, seeds.
+
+Each run is a subprocess of `python -m experiments.exp`, as a user starts it. They
+are few and small (2 epochs of 24 steps, timeout 60 tics), but real: the ViZDoom
+engine, jit-compiled updates and orbax checkpoints on disk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgrl import envs, experts
+from sgrl.logs import deterministic_fields, read_metrics
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def expert_file(tmp_path_factory) -> Path:
+    """A small scripted-expert dataset of basic (timeout 60, as the smoke preset)."""
+    path = tmp_path_factory.mktemp("data") / "basic-paper-scripted.npz"
+    env = envs.make("basic", "paper", privileged=True, timeout=60)
+    try:
+        policy = experts.make_expert("scripted", env, seed=0)
+        data = experts.collect(env, policy, task="basic", profile="paper", expert="scripted",
+                               seed=0, max_episodes=50, max_pairs=300, progress=False)
+    finally:
+        env.close()
+    experts.save(path, data)
+    return path
+
+
+def exp(args: list[str]) -> subprocess.Popen:
+    # A session of its own, so that a kill can take the engine processes with it, as a
+    # machine that dies does (an orphaned engine would also hold the output pipe open).
+    return subprocess.Popen([sys.executable, "-m", "experiments.exp", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def run_exp(args: list[str]) -> str:
+    proc = exp(args)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out
+    return out
+
+
+def smoke(run_dir: Path, expert_file: Path, *extra: str) -> list[str]:
+    return ["smoke", "--agent", "ours", "--expert", str(expert_file), "--run-dir", str(run_dir),
+            *extra]
+
+
+def det(path: Path) -> list[dict]:
+    return [deterministic_fields(m) for m in read_metrics(path / "metrics.jsonl")]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, expert_file) -> Path:
+    """An uninterrupted 2-seed, 3-epoch `ours` run: the baseline of the tests below."""
+    run = tmp_path_factory.mktemp("runs") / "ours"
+    run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    return run
+
+
+@pytest.mark.parametrize("agent", ["ours", "dqn"])
+def test_smoke_run_writes_every_output(agent, reference, tmp_path, expert_file):
+    if agent == "ours":
+        run = reference
+    else:
+        run = tmp_path / "dqn"
+        run_exp(["smoke", "--agent", "dqn", "--seeds", "2", "--run-dir", str(run)])
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["agent"] == agent and cfg["lr"] == 1e-3 and cfg["target_period"] == 10
+    lines = read_metrics(run / "metrics.jsonl")
+    assert [(m["epoch"], m["seed"]) for m in lines] == [
+        (e, s) for e in range(cfg["epochs"]) for s in (0, 1)]
+    for key in ("env_steps", "updates", "eval_return_mean", "eval_return_std", "eval_episodes",
+                "train_episode_returns", "td_loss", "tpg_loss", "q_mean", "epsilon",
+                "guidance_mean", "wall_time", "env_steps_per_s", "updates_per_s"):
+        assert key in lines[-1], key
+    assert lines[-1]["env_steps"] == cfg["epochs"] * cfg["steps_per_epoch"]
+    assert lines[-1]["updates"] > 0 and np.isfinite(lines[-1]["td_loss"])
+    assert (lines[-1]["tpg_loss"] != 0) == (agent == "ours")
+    assert (lines[-1]["guidance_mean"] != 0) == (agent == "ours")
+    assert lines[2]["epoch"] == 1 and lines[2]["epsilon"] == pytest.approx(0.95)
+    assert (run / "curves.png").stat().st_size > 1000
+    assert list((run / "tb").glob("seed_*/events.out.tfevents.*"))
+    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+
+
+def test_sigkill_mid_epoch_then_resume_gives_identical_metrics(reference, tmp_path,
+                                                               expert_file):
+    run = tmp_path / "killed"
+    proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    # Kill during the second epoch: after the first checkpoint is on disk.
+    deadline = time.time() + 300
+    while time.time() < deadline and not (run / "checkpoints" / "24").exists():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert len(read_metrics(run / "metrics.jsonl")) < 6, "killed too late to test resume"
+    out = run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    assert "resuming at step" in out
+    assert det(run) == det(reference)
+
+
+def test_sigint_checkpoints_and_resumes(reference, tmp_path, expert_file):
+    run = tmp_path / "interrupted"
+    proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    deadline = time.time() + 300
+    while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C does: the engines get it too
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out
+    assert "checkpoint saved" in out
+    run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    assert det(run) == det(reference)
+
+
+def test_seed_zero_of_a_sweep_is_the_single_seed_run(reference, tmp_path, expert_file):
+    """Seed i of an S-seed run is the run with seed i: same episodes, same exploration.
+
+    The vmapped update is a different XLA program from the single-seed one, so floats
+    agree to rounding, not bit for bit; discrete outcomes (returns, episodes) agree
+    exactly over this run (README, "Seeds").
+    """
+    run = tmp_path / "solo"
+    run_exp(smoke(run, expert_file, "--seeds", "1", "--epochs", "3"))
+    solo = det(run)
+    swept = [m for m in det(reference) if m["seed"] == 0]
+    assert len(solo) == len(swept) == 3
+    for a, b in zip(solo, swept, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            if isinstance(a[key], float):
+                assert a[key] == pytest.approx(b[key], rel=1e-3, abs=1e-4), key
+            else:
+                assert a[key] == b[key], key
+    seed1 = [m for m in det(reference) if m["seed"] == 1]
+    assert [m["train_episode_returns"] for m in seed1] != [m["train_episode_returns"]
+                                                           for m in swept] or \
+        [m["td_loss"] for m in seed1] != [m["td_loss"] for m in swept]
+
+
+def test_a_run_directory_of_another_config_is_refused(reference, expert_file):
+    before = {p: p.read_bytes() for p in reference.rglob("*") if p.is_file()}
+    proc = exp(smoke(reference, expert_file, "--seeds", "2", "--epochs", "3", "--lr", "0.01"))
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "holds another run" in out and "lr" in out
+    assert {p: p.read_bytes() for p in reference.rglob("*") if p.is_file()} == before
