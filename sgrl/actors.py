@@ -9,12 +9,19 @@ deterministic given both, so `restore` rebuilds it exactly after a restart.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 EnvFn = Callable[[], Any]
+MAX_RESTARTS = 3  # consecutive engine failures of one call before the run gives up
+log = logging.getLogger(__name__)
+
+
+class EngineFailure(RuntimeError):
+    """An engine kept failing after MAX_RESTARTS restarts."""
 
 
 class EnvGroup:
@@ -45,9 +52,49 @@ class EnvGroup:
         if episode_seed is None:
             episode_seed = int(self.rngs[i].integers(2**31 - 1))
         self.episode_seed[i] = episode_seed
-        self.obs[i], _ = self.envs[i].reset(seed=episode_seed)
         self.actions[i] = []
         self.returns[i] = 0.0
+        self.obs[i], _ = self._guarded(i, lambda: self.envs[i].reset(seed=episode_seed))
+
+    def _guarded(self, i: int, call: Callable[[], Any]) -> Any:
+        """Runs `call` on environment i; if its engine dies, restarts it and redoes the call.
+
+        The episode in progress is redone from its seed and the actions taken so far
+        (ViZDoom is deterministic given both), so the restart changes nothing the
+        learner sees; it is counted in `restarts` and logged.
+        """
+        from sgrl.envs import ENGINE_ERRORS
+
+        for attempt in range(MAX_RESTARTS + 1):
+            try:
+                if attempt:
+                    self._rebuild(i)
+                return call()
+            except ENGINE_ERRORS as e:
+                if attempt == MAX_RESTARTS:
+                    raise EngineFailure(
+                        f"the ViZDoom engine of environment {i} failed {attempt + 1} times in "
+                        f"a row ({type(e).__name__}: {e}); the run stops here and resumes from "
+                        "its last checkpoint when started again") from e
+                self.restarts[i] += 1
+                log.warning("ViZDoom engine of environment %d failed (%s: %s); restarting it "
+                            "and redoing episode seed %d from its %d actions", i,
+                            type(e).__name__, e, self.episode_seed[i], len(self.actions[i]))
+        raise AssertionError("unreachable")
+
+    def _rebuild(self, i: int) -> None:
+        """A fresh engine for environment i, back where the episode in progress was."""
+        try:
+            self.envs[i].close()
+        except Exception:  # the old engine is gone; closing it may fail in any way
+            pass
+        self.envs[i] = self.env_fn()
+        actions, self.actions[i], self.returns[i] = self.actions[i], [], 0.0
+        self.obs[i], _ = self.envs[i].reset(seed=int(self.episode_seed[i]))
+        for a in actions:
+            self.obs[i], r, *_ = self.envs[i].step(int(a))
+            self.actions[i].append(int(a))
+            self.returns[i] += r
 
     def reset_all(self) -> None:
         for i in range(len(self)):
@@ -72,7 +119,8 @@ class EnvGroup:
         finished = np.zeros(S, np.float64)
         for i in np.flatnonzero(active):
             a = int(actions[i])
-            next_obs[i], r, term[i], trunc[i], _ = self.envs[i].step(a)
+            next_obs[i], r, term[i], trunc[i], _ = self._guarded(
+                i, lambda i=i, a=a: self.envs[i].step(a))
             reward[i] = r
             self.actions[i].append(a)
             self.returns[i] += r

@@ -35,6 +35,7 @@ import vizdoom as vzd
 from sgrl.tasks import PAPER_NAMES, TASK_NAMES, Task, get_task, task_fields
 
 __all__ = [
+    "ENGINE_ERRORS",
     "ENV_IDS",
     "ENV_OPTIONS",
     "OBS_SHAPE",
@@ -56,6 +57,11 @@ PRIVILEGED_VARIABLES = (
     "KILLCOUNT", "HITCOUNT", "HITS_TAKEN", "DAMAGECOUNT", "DAMAGE_TAKEN", "ITEMCOUNT", "DEAD",
 )
 _PLAYER_NAME = "DoomPlayer"
+ENGINE_ERRORS = (
+    vzd.ViZDoomUnexpectedExitException, vzd.ViZDoomIsNotRunningException,
+    vzd.ViZDoomErrorException, vzd.MessageQueueException, vzd.SharedMemoryException,
+)
+"""What the engine raises when its process died or hung up; `sgrl.actors` restarts on these."""
 
 
 def downscale(frame: np.ndarray, size: int = 80) -> np.ndarray:
@@ -367,6 +373,20 @@ class DoomEnv(gym.Env):
             "variables": {name: get(getattr(gv, name)) for name in PRIVILEGED_VARIABLES},
             "objects": objects,
         }
+
+    def engine_pid(self) -> int | None:
+        """The pid of this environment's engine process (None if it is not running)."""
+        import psutil
+
+        if self._tmpdir is None:
+            return None
+        for child in psutil.Process().children(recursive=True):
+            try:
+                if self._tmpdir in " ".join(child.cmdline()):
+                    return child.pid
+            except psutil.Error:
+                continue
+        return None
 
     def close(self) -> None:
         """Stops the engine and removes its temporary files; safe to call twice."""
