@@ -71,8 +71,10 @@ class Checkpointer:
             try:
                 out = self.manager.restore(step, args=args)
             except Exception as e:  # orbax raises many types for a damaged step
+                kept = self._set_aside(step)
                 warnings.append(f"checkpoint step {step} is unreadable ({type(e).__name__}: "
-                                f"{str(e)[:200]}); falling back to the one before")
+                                f"{str(e)[:200]}); moved to {kept}, falling back to the one "
+                                "before")
                 log.warning(warnings[-1])
                 continue
             return step, out["state"], out["replay"], out["host"], warnings
@@ -81,6 +83,19 @@ class Checkpointer:
                 f"no checkpoint under {self.directory} could be restored: " + "; ".join(warnings)
                 + ". Delete the run directory to start over, or pass another --run-dir.")
         return None
+
+    def _set_aside(self, step: int) -> Path:
+        """Moves an unreadable step out of the manager's way (kept for inspection)."""
+        aside = self.directory.parent / "checkpoints_unreadable"
+        aside.mkdir(exist_ok=True)
+        target = aside / f"{step}"
+        n = 0
+        while target.exists():
+            n += 1
+            target = aside / f"{step}.{n}"
+        os.replace(self.directory / str(step), target)
+        self.manager.reload()
+        return target
 
     def close(self) -> None:
         self.manager.close()

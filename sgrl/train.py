@@ -34,7 +34,7 @@ from sgrl.config import Config, ConfigError, learner_agent, resolve
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
 
-TRAIN_STREAM, EVAL_STREAM, ACT_STREAM, DROP_STREAM = 1, 2, 3, 4
+TRAIN_STREAM, EVAL_STREAM, DROP_STREAM = 1, 2, 4  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
 RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints")
@@ -115,10 +115,9 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     memory = subgoals.broadcast_seeds(subgoals.make_memory(states.frames, states.pairs), S)
     if cfg.memory_keep < 1:
         # Each seed drops its own pairs, once, before learning starts (ours-half-data).
-        keys = jnp.stack([jax.random.fold_in(jax.random.key(s), DROP_STREAM) for s in seeds])
-        mask = jax.vmap(lambda k, m: jax.random.uniform(k, m.shape) < cfg.memory_keep
-                        )(keys, memory.mask) & memory.mask
-        memory = memory.replace(mask=mask)
+        keep = np.stack([np.random.default_rng(np.random.SeedSequence([s, DROP_STREAM]))
+                         .random(len(states.pairs)) < cfg.memory_keep for s in seeds])
+        memory = memory.replace(mask=memory.mask & keep)
     actions = experts.load_actions(cfg.expert) if cfg.agent == "lfd" else None
     return memory, actions
 
@@ -129,7 +128,8 @@ class Learner:
     def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory):
         axes = subgoals.seed_axes(memory)
         self.uses_memory = lcfg.agent == "ours"
-        self.update = jax.jit(jax.vmap(L.make_update(lcfg), in_axes=(0, 0, axes)),
+        self.update = jax.jit(jax.vmap(_finite_or_unchanged(L.make_update(lcfg)),
+                                       in_axes=(0, 0, axes)),
                               donate_argnums=0, compiler_options=L.compiler_options("update"))
         act = L.make_act(lcfg)
 
@@ -145,6 +145,27 @@ class Learner:
         self.refresh = jax.jit(jax.vmap(L.make_refresh(lcfg), in_axes=(0, axes),
                                         out_axes=axes),
                                compiler_options=L.compiler_options("refresh"))
+
+
+def _finite_or_unchanged(update):
+    """Wraps `update` so that a non-finite loss or parameter leaves the state as it was.
+
+    Returns `update'(state, batch, memory) -> (state, metrics, finite bool[])`; the host
+    reads `finite` and stops or skips (`Config.nan_policy`) — training never continues
+    from garbage.
+    """
+    def guarded(state, batch, memory):
+        new, metrics = update(state, batch, memory)
+        finite = jnp.isfinite(metrics["loss"]) & jnp.all(jnp.stack(
+            [jnp.isfinite(x).all() for x in jax.tree.leaves(new.params)]))
+        keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(finite, x, y), a, b)  # noqa: E731
+        new = new.replace(params=keep(new.params, state.params),
+                          target_params=keep(new.target_params, state.target_params),
+                          opt_state=keep(new.opt_state, state.opt_state),
+                          step=jnp.where(finite, new.step, state.step))
+        return new, metrics, finite
+
+    return guarded
 
 
 def epsilon(cfg: Config, epoch: int) -> float:
@@ -178,10 +199,10 @@ class Run:
         self.learner = Learner(self.lcfg, self.memory)
         self.replay = Replay(cfg.seeds, cfg.replay_capacity, self.obs_shape, cfg.n_step,
                              self.seeds)
-        root = [jax.random.key(s) for s in self.seeds]
-        self.act_keys = jnp.stack([jax.random.fold_in(k, ACT_STREAM) for k in root])
-        self.eval_keys = jnp.stack([jax.random.fold_in(k, EVAL_STREAM) for k in root])
-        self.state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(jnp.stack(root))
+        # One root key per seed, split by purpose: learner init, acting, evaluation.
+        k_init, self.act_keys, self.eval_keys = jnp.stack(
+            [jax.random.split(jax.random.key(s), 3) for s in self.seeds], axis=1)
+        self.state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
         if self.expert_actions is not None:
             self.expert_frames = np.asarray(self.memory.frames)
             self.expert_pairs = np.asarray(self.memory.pairs)
@@ -250,10 +271,30 @@ class Run:
             self.memory = self.learner.refresh(self.state.params, self.memory)
         batch = self._expert_batch() if self.expert_actions is not None else \
             self.replay.sample(cfg.batch_size)
-        self.state, metrics = self.learner.update(self.state, batch, self.memory)
-        self.update_metrics.append(metrics)
+        self.state, metrics, finite = self.learner.update(self.state, batch, self.memory)
+        finite = np.asarray(finite)
         self.updates += 1
+        if not finite.all():
+            self._non_finite(~finite)
+            metrics["nan_skipped"] = jnp.asarray(~finite, jnp.float32)
+        else:
+            metrics["nan_skipped"] = jnp.zeros(len(self.seeds), jnp.float32)
+        self.update_metrics.append(metrics)
         self.timers["learner_time"] += time.perf_counter() - t0
+
+    def _non_finite(self, bad: np.ndarray) -> None:
+        seeds = [self.seeds[i] for i in np.flatnonzero(bad)]
+        where = f"update {self.updates} (environment step {self.t}) of seed(s) {seeds}"
+        if self.cfg.nan_policy == "skip":
+            print(f"warning: non-finite loss or parameters at {where}; update skipped",
+                  file=sys.stderr)
+            return
+        steps = self.checkpointer.steps()
+        last = f"step {steps[-1]}" if steps else "none yet"
+        raise RunError(f"non-finite loss or parameters at {where}. The update was not "
+                       f"applied; the last good checkpoint is {last} under "
+                       f"{self.checkpointer.directory}. Lower --lr, or pass --nan-policy skip "
+                       "to skip such updates.")
 
     def _expert_batch(self) -> L.Batch:
         """LfD trains on the expert's (state, action) pairs only; the rest of the batch is 0."""

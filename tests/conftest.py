@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import jax
 import pytest
 
@@ -11,3 +13,20 @@ def _clear_chex_trace_counter():
 
     chex.clear_trace_counter()
     yield
+
+
+@pytest.fixture(scope="session")
+def expert_file(tmp_path_factory) -> Path:
+    """A small scripted-expert dataset of basic (timeout 60 tics, as the smoke preset)."""
+    from sgrl import envs, experts
+
+    path = tmp_path_factory.mktemp("data") / "basic-paper-scripted.npz"
+    env = envs.make("basic", "paper", privileged=True, timeout=60)
+    try:
+        policy = experts.make_expert("scripted", env, seed=0)
+        data = experts.collect(env, policy, task="basic", profile="paper", expert="scripted",
+                               seed=0, max_episodes=50, max_pairs=300, progress=False)
+    finally:
+        env.close()
+    experts.save(path, data)
+    return path

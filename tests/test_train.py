@@ -18,26 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sgrl import envs, experts
 from sgrl.logs import deterministic_fields, read_metrics
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def expert_file(tmp_path_factory) -> Path:
-    """A small scripted-expert dataset of basic (timeout 60, as the smoke preset)."""
-    path = tmp_path_factory.mktemp("data") / "basic-paper-scripted.npz"
-    env = envs.make("basic", "paper", privileged=True, timeout=60)
-    try:
-        policy = experts.make_expert("scripted", env, seed=0)
-        data = experts.collect(env, policy, task="basic", profile="paper", expert="scripted",
-                               seed=0, max_episodes=50, max_pairs=300, progress=False)
-    finally:
-        env.close()
-    experts.save(path, data)
-    return path
 
 
 def exp(args: list[str]) -> subprocess.Popen:
