@@ -15,7 +15,7 @@ ARGS   ?=
 EXPERT_FILE := data/experts/$(TASK)-$(PROFILE)-$(EXPERT).npz
 RUN_DIR := $(if $(RUN),$(RUN),runs/$(TASK)-$(AGENT)-$(PRESET)-s$(SEEDS))
 
-.PHONY: install test test-fast bench exp expert lint clean
+.PHONY: install test test-fast bench exp expert paper report lint clean
 
 install: $(STAMP)
 
@@ -45,6 +45,13 @@ expert: $(STAMP)
 
 $(EXPERT_FILE): | $(STAMP)
 	$(PY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
+
+# The paper's comparison (agents x TASK, or TASK=all), resumable; then its tables and plots.
+paper: $(STAMP)
+	$(PY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --preset $(PRESET) $(ARGS)
+
+report: $(STAMP)
+	$(PY) -m experiments.report $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -48,13 +48,14 @@ class Checkpointer:
         self.manager.save(step, args=args, force=True)
         self.manager.wait_until_finished()
 
-    def restore(self, abstract_state: Any, abstract_replay: dict[str, Any]
+    def restore(self, abstract_state: Any, abstract_replay: dict[str, Any] | None
                 ) -> tuple[int, Any, dict[str, Any], dict[str, Any], list[str]] | None:
         """Restores the newest readable step, falling back to older ones.
 
         Args:
           abstract_state: the TrainState's shapes (`jax.eval_shape` of the init).
-          abstract_replay: the replay's arrays (NumPy, the shapes this run expects).
+          abstract_replay: the replay's arrays (NumPy, the shapes this run expects), or
+            None to skip the replay (evaluation needs only the state); then replay is None.
 
         Returns:
           None when the run has no checkpoint; else (step, state, replay, host, warnings),
@@ -65,11 +66,12 @@ class Checkpointer:
         """
         warnings = []
         for step in reversed(self.steps()):
-            args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
-                                      replay=ocp.args.StandardRestore(abstract_replay),
-                                      host=ocp.args.JsonRestore())
+            items = dict(state=ocp.args.StandardRestore(abstract_state),
+                         host=ocp.args.JsonRestore())
+            if abstract_replay is not None:
+                items["replay"] = ocp.args.StandardRestore(abstract_replay)
             try:
-                out = self.manager.restore(step, args=args)
+                out = self.manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as e:  # orbax raises many types for a damaged step
                 kept = self._set_aside(step)
                 warnings.append(f"checkpoint step {step} is unreadable ({type(e).__name__}: "
@@ -77,7 +79,8 @@ class Checkpointer:
                                 "before")
                 log.warning(warnings[-1])
                 continue
-            return step, out["state"], out["replay"], out["host"], warnings
+            replay = out["replay"] if abstract_replay is not None else None
+            return step, out["state"], replay, out["host"], warnings
         if warnings:
             raise CheckpointError(
                 f"no checkpoint under {self.directory} could be restored: " + "; ".join(warnings)

@@ -168,6 +168,13 @@ def _finite_or_unchanged(update):
     return guarded
 
 
+@jax.jit
+def _select_seeds(which, new, old):
+    """Per seed, `new` where `which` bool[S] else `old` (trees with a leading [S])."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(which.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
 def epsilon(cfg: Config, epoch: int) -> float:
     """ε of an epoch: eps_start × eps_decay^epoch, floored at eps_min."""
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay**epoch)
@@ -215,6 +222,11 @@ class Run:
         self.pending = np.zeros(cfg.seeds, bool)  # guidance of the last transition not yet known
         self.prev_phi = self.prev_g = None
         self.stop_signal: int | None = None
+        # Each seed's best model so far (by mean evaluation return): the paper's tables
+        # report the best model, so it is kept beside the latest one in every checkpoint.
+        self.best_params = jax.tree.map(jnp.copy, self.state.params)
+        self.best_return = np.full(cfg.seeds, -np.inf)
+        self.best_epoch = np.full(cfg.seeds, -1)
         self.timers = dict(env_time=0.0, learner_time=0.0)
 
     def _new_epoch_accumulators(self) -> None:
@@ -378,17 +390,23 @@ class Run:
             "expert_rng": ([r.bit_generator.state for r in self.expert_rngs]
                            if self.expert_actions is not None else None),
         }
-        state = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask}
+        state = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
+                 "best_params": self.best_params}
+        host["best_return"] = self.best_return.tolist()
+        host["best_epoch"] = self.best_epoch.tolist()
         self.checkpointer.save(self.t, state, self.replay.state_dict(), host)
 
     def restore(self) -> list[str]:
         """Loads the newest readable checkpoint; returns warnings about skipped ones."""
-        target = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask}
+        target = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
+                  "best_params": self.best_params}
         out = self.checkpointer.restore(target, self.replay.state_dict())
         if out is None:
             return []
         _, state, replay, host, warnings = out
-        self.state = state["train"]
+        self.state, self.best_params = state["train"], state["best_params"]
+        self.best_return = np.asarray(host["best_return"], float)
+        self.best_epoch = np.asarray(host["best_epoch"], int)
         self.memory = self.memory.replace(cache=state["cache"], mask=state["mask"])
         self.replay.load_state_dict(replay, host["replay_rng"])
         self.t, self.updates = host["t"], host["updates"]
@@ -407,10 +425,73 @@ class Run:
                 r.bit_generator.state = s
         return warnings
 
+    def track_best(self, epoch: int, eval_returns: list[list[float]]) -> None:
+        """Keeps each seed's parameters of its best evaluation so far."""
+        means = np.array([np.mean(r) for r in eval_returns])
+        better = means > self.best_return
+        if better.any():
+            self.best_params = _select_seeds(jnp.asarray(better), self.state.params,
+                                             self.best_params)
+            self.best_return = np.where(better, means, self.best_return)
+            self.best_epoch = np.where(better, epoch, self.best_epoch)
+
     def close(self) -> None:
         self.checkpointer.close()
         self.train_envs.close()
         self.eval_envs.close()
+
+
+# ------------------------------------------------------------------ trained models
+@dataclasses.dataclass(frozen=True)
+class Trained:
+    """A run's learned parameters, as its newest readable checkpoint holds them.
+
+    Attributes:
+      cfg: the run's resolved config; lcfg: its learner config.
+      params, best_params: [S]-stacked parameters, latest and each seed's best.
+      memory: the [S]-seeded expert memory (cache and mask as trained).
+      best_epoch, best_return: per seed, when the best model was evaluated and its return.
+      step: environment steps per seed at the checkpoint.
+    """
+
+    cfg: Config
+    lcfg: L.LearnerConfig
+    params: Any
+    best_params: Any
+    memory: subgoals.Memory
+    best_epoch: np.ndarray
+    best_return: np.ndarray
+    step: int
+
+
+def load_trained(run_dir: str | os.PathLike) -> Trained:
+    """Loads a run directory's models for evaluation (no environment is started)."""
+    from sgrl.tasks import get_task
+
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise RunError(f"{run_dir} is not an sgrl run directory (no config.json)")
+    cfg = Config(**json.loads(path.read_text()))
+    seeds = [cfg.seed + i for i in range(cfg.seeds)]
+    memory, _ = load_memory(cfg, seeds)
+    lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
+    keys = jnp.stack([jax.random.key(s) for s in seeds])
+    state = jax.vmap(lambda k: L.init(k, lcfg))(keys)
+    target = {"train": state, "cache": memory.cache, "mask": memory.mask,
+              "best_params": state.params}
+    checkpointer = Checkpointer(run_dir, cfg.keep_checkpoints)
+    try:
+        out = checkpointer.restore(target, None)
+    finally:
+        checkpointer.close()
+    if out is None:
+        raise RunError(f"{run_dir} has no checkpoint yet")
+    step, item, _, host, _ = out
+    return Trained(cfg=cfg, lcfg=lcfg, params=item["train"].params,
+                   best_params=item["best_params"],
+                   memory=memory.replace(cache=item["cache"], mask=item["mask"]),
+                   best_epoch=np.asarray(host["best_epoch"]),
+                   best_return=np.asarray(host["best_return"]), step=step)
 
 
 # ------------------------------------------------------------------------ the loop
@@ -482,6 +563,7 @@ def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: M
                   board: TensorBoard) -> list[dict[str, Any]]:
     cfg = run.cfg
     eval_returns = run.evaluate(epoch)
+    run.track_best(epoch, eval_returns)
     now = time.perf_counter()
     lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
     run._new_epoch_accumulators()
