@@ -35,6 +35,24 @@ def timeit(fn, *args, reps: int | None = None, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
+def interleaved(steps: dict, reps: int | None = None) -> dict:
+    """Median seconds of each callable, timed in rounds (one call of each per round).
+
+    Interleaving makes the ratios between them robust to the slow drifts of a
+    shared CPU (other jobs starting and stopping).
+    """
+    for fn in steps.values():
+        for _ in range(2):
+            jax.block_until_ready(fn())
+    times = {name: [] for name in steps}
+    for _ in range(reps or REPS):
+        for name, fn in steps.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
 def make_batch(rng, lead=()) -> learner.Batch:
     def u8():
         return rng.integers(0, 256, (*lead, B, *SHAPE), dtype=np.uint8)
@@ -49,8 +67,8 @@ def make_memory(rng, cfg) -> subgoals.Memory:
     return mem.replace(cache=jnp.asarray(rng.random((N_PAIRS + 1, cfg.hidden), np.float32)))
 
 
-def update_time(cfg, options, rng, memory, seeds: int = 0) -> float:
-    """Seconds per call of the jitted update (``seeds`` > 0: vmapped over that many)."""
+def update_step(cfg, options, rng, memory, seeds: int = 0):
+    """A callable running one jitted update (``seeds`` > 0: vmapped over that many)."""
     if seeds:
         state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
             jax.random.split(jax.random.key(0), seeds))
@@ -66,11 +84,11 @@ def update_time(cfg, options, rng, memory, seeds: int = 0) -> float:
     def step():
         box[0], metrics = update(box[0], batch, memory)
         return metrics
-    return timeit(step, warmup=2)
+    return step
 
 
-def in_turn_time(cfg, options, rng, memory, seeds: int) -> float:
-    """Seconds for ``seeds`` single-seed updates one after another (one jitted update)."""
+def in_turn_step(cfg, options, rng, memory, seeds: int):
+    """A callable running ``seeds`` single-seed updates one after another (one jit)."""
     update = jax.jit(learner.make_update(cfg), donate_argnums=0, compiler_options=options)
     states = [jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(s)) for s in range(seeds)]
     batches = [make_batch(rng) for _ in range(seeds)]
@@ -79,7 +97,7 @@ def in_turn_time(cfg, options, rng, memory, seeds: int) -> float:
         for s in range(seeds):
             states[s], _ = update(states[s], batches[s], memory)
         return states
-    return timeit(step, warmup=1)
+    return step
 
 
 def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
@@ -153,20 +171,17 @@ def row(name: str, value: float, unit: str, note: str = "") -> None:
 
 
 def bench_update_grid(rng, memory):
-    """dqn updates/s for every encoder formulation × XLA option set; returns the table."""
-    table = {}
-    for impl in IMPLS:
-        for opt in ("default", "eigen-conv"):
-            cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
-            table[impl, opt] = update_time(cfg, OPTIONS[opt], rng, memory)
-            row(f"dqn update, encoder={impl}, xla={opt}", 1 / table[impl, opt], "updates/s")
-    best_impl = min(("seed", "patches"), key=lambda i: min(table[i, o] for o in
-                                                           ("default", "eigen-conv")))
-    for opt in ("no-ynn", "eigen-conv+fast-math", "eigen-conv+vec512"):
-        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=best_impl)
-        table[best_impl, opt] = update_time(cfg, OPTIONS[opt], rng, memory)
-        row(f"dqn update, encoder={best_impl}, xla={opt}", 1 / table[best_impl, opt],
-            "updates/s")
+    """dqn updates/s for encoder formulations × XLA option sets, all interleaved."""
+    configs = [(impl, opt) for impl in IMPLS for opt in ("default", "eigen-conv")]
+    configs += [("seed", opt) for opt in ("no-ynn", "eigen-conv+fast-math",
+                                          "eigen-conv+vec512")]
+    steps = {}
+    for impl, opt in configs:
+        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
+        steps[impl, opt] = update_step(cfg, OPTIONS[opt], rng, memory)
+    table = interleaved(steps)
+    for (impl, opt), t in table.items():
+        row(f"dqn update, encoder={impl}, xla={opt}", 1 / t, "updates/s")
     return table
 
 
@@ -175,9 +190,11 @@ def bench_defaults(rng, memory, peak):
     opts = learner.compiler_options("update")
     dqn = learner.LearnerConfig(agent="dqn", num_actions=A)
     ours = learner.LearnerConfig(agent="ours", num_actions=A)
-    t_dqn = update_time(dqn, opts, rng, memory)
-    t_ours = update_time(ours, opts, rng, memory)
-    row("dqn update (sgrl default)", 1 / t_dqn, "updates/s", f"encoder={dqn.encoder_impl}")
+    times = interleaved({"dqn": update_step(dqn, opts, rng, memory),
+                         "ours": update_step(ours, opts, rng, memory)})
+    t_dqn, t_ours = times["dqn"], times["ours"]
+    row("dqn update (sgrl default)", 1 / t_dqn, "updates/s",
+        f"encoder={dqn.encoder_impl}, xla=learner.compiler_options('update')")
     row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s")
     flops = update_flops(dqn)
     achieved = flops / t_dqn
@@ -185,7 +202,8 @@ def bench_defaults(rng, memory, peak):
     row("dqn update achieved", achieved / 1e9, "GFLOP/s", f"{achieved / peak:.1%} of peak")
     for agent in ("ours", "dqn"):
         cfg = learner.LearnerConfig(agent=agent, num_actions=A)
-        for impl, opt in (("seed", "act"), ("seed", "update"), ("patches", "act")):
+        for impl, opt in (("seed", "act"), ("seed", "update"), ("patches", "act"),
+                          ("conv", "act")):
             cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
             row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
@@ -195,9 +213,9 @@ def bench_defaults(rng, memory, peak):
                                         memory, chunk)
         row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}", t_refresh[chunk], "s",
             f"= {t_refresh[chunk] / t_ours:.1f} ours updates")
-    t_refresh["eigen"] = refresh_time(ours, opts, rng, memory, 256)
-    row("refresh, chunk 256, xla=update options", t_refresh["eigen"], "s",
-        f"= {t_refresh['eigen'] / t_ours:.1f} ours updates")
+    t_ynn = refresh_time(ours, None, rng, memory, 256)
+    row("refresh, chunk 256, xla=default (YNN) options", t_ynn, "s",
+        f"= {t_ynn / t_ours:.1f} ours updates")
     return t_dqn, t_ours, achieved, min(t_refresh.values())
 
 
@@ -208,8 +226,9 @@ def bench_seeds(rng, memory):
     for impl, seeds in (("seed", (1, 2, 5)), ("patches", (5,)), ("lax+custom", (2,))):
         cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
         for s in seeds:
-            t_vmap = update_time(cfg, opts, rng, memory, seeds=s)
-            t_turn = in_turn_time(cfg, opts, rng, memory, s)
+            times = interleaved({"vmap": update_step(cfg, opts, rng, memory, seeds=s),
+                                 "turn": in_turn_step(cfg, opts, rng, memory, s)})
+            t_vmap, t_turn = times["vmap"], times["turn"]
             row(f"{s} seeds, encoder={impl}: vmapped", s / t_vmap, "seed-updates/s")
             row(f"{s} seeds, encoder={impl}: in turn", s / t_turn, "seed-updates/s",
                 f"vmapped/in-turn = {t_turn / t_vmap:.2f}")

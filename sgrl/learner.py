@@ -42,11 +42,13 @@ sg = jax.lax.stop_gradient
 
 _COMPILER_OPTIONS = {
     # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
-    # default YNN kernels for the weight gradients of the update; YNN is best for
-    # batch-1 acting and the forward-only refresh.
-    "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    # default YNN kernels for the update (weight gradients) and for the large-batch
+    # refresh; YNN's are best for batch-1 acting. 512-bit vectors help the update's
+    # fused elementwise loops (pools, ReLU masks). No fast-math: masked pairs are −inf.
+    "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
+               "xla_cpu_prefer_vector_width": 512},
     "act": {},
-    "refresh": {},
+    "refresh": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
 }
 
 
