@@ -1,0 +1,266 @@
+"""Evaluation of trained models: N seeded test episodes per seed, with or without memory.
+
+Used by the paper's tables (`experiments/paper.py`, `experiments/report.py`):
+
+* Table 1: each seed's best model, ε = 0.05, ≥ 100 episodes (`best_scores`, cached
+  in the run directory as `eval_best.json`).
+* Table 2: the best `ours` model with 100%, 50% and 10% of its expert pairs kept at
+  test time (`dropout_mask`, a mask over the pairs: same shapes, no recompilation),
+  and the self-taught policy μ(a|s), which acts without any memory
+  (`Evaluator(..., memory_free=True)`).
+
+Every seed acts through one jitted, seed-vmapped `act`; the host steps one
+`EnvGroup` environment per seed in lockstep. Test episodes are seeded by
+`episode_seeds(seed, E)`: a stream apart from training's and the per-epoch
+evaluation's, and the same for every agent and every call, so two numbers in the
+tables differ by the model, never by the episodes drawn (common random numbers).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgrl import learner as L
+from sgrl import subgoals
+from sgrl.actors import EnvGroup
+
+TEST_STREAM = 8  # SeedSequence purpose of test episodes (train.py uses 1, 2 and 4)
+DROPOUT_STREAM = 16  # purpose of the test-time memory dropout permutation
+ACT_TAG = 0x7E57  # folded into key(seed): the test acting keys
+EVAL_EPSILON = 0.05
+BEST_FILE = "eval_best.json"
+
+
+# --------------------------------------------------------------------------- pure parts
+def episode_seeds(seed: int, episodes: int) -> np.ndarray:
+    """The test episode seeds of run seed `seed`: i64[episodes].
+
+    A prefix-stable stream: the first E seeds are the same whatever `episodes` is.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), TEST_STREAM]))
+    return rng.integers(2**31 - 1, size=episodes)
+
+
+def dropout_mask(mask: np.ndarray, seeds: list[int], keep: float) -> np.ndarray:
+    """Keeps exactly round(keep × valid) of each seed's valid pairs, chosen per seed.
+
+    Each seed draws one permutation of its valid pairs (from `SeedSequence([seed,
+    DROPOUT_STREAM])`) and keeps a prefix of it, so for one seed the kept sets are
+    nested (10% ⊂ 50% ⊂ 100%) and at least one pair stays.
+
+    Args:
+      mask: bool[S, N], the pairs valid as trained (ours-half-data has dropped some).
+      seeds: the S run seeds.
+      keep: fraction in (0, 1].
+
+    Returns:
+      bool[S, N], a subset of `mask`.
+    """
+    if not 0 < keep <= 1:
+        raise ValueError(f"keep must lie in (0, 1], got {keep}")
+    mask = np.asarray(mask, bool)
+    out = np.zeros_like(mask)
+    for i, seed in enumerate(seeds):
+        valid = np.flatnonzero(mask[i])
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), DROPOUT_STREAM]))
+        kept = rng.permutation(valid)[:max(1, round(keep * len(valid)))]
+        out[i, kept] = True
+    return out
+
+
+def make_act_all(lcfg: L.LearnerConfig, memory_free: bool = False) -> Callable:
+    """The seed-vmapped act, pure and un-jitted.
+
+    Returns:
+      `act_all(params, memory, obs u8[S,h,w,1], base_keys key[S], counter i32[],
+      epsilon f32[]) -> (actions i32[S], aux)`; with `memory_free` the memory
+      argument is ignored (pass None) and `lcfg.agent` must not need one.
+    """
+    act = L.make_act(lcfg)
+    axes = None if memory_free else subgoals.seed_axes(None)
+
+    def act_all(params, memory, obs, base_keys, counter, epsilon):
+        keys = jax.vmap(jax.random.fold_in, (0, None))(base_keys, counter)
+        return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys, epsilon)
+
+    return act_all
+
+
+def summarize(returns: np.ndarray) -> dict[str, Any]:
+    """Per-seed means and their mean ± standard error over seeds.
+
+    Args:
+      returns: f64[S, E], test returns.
+
+    Returns:
+      {"per_seed_mean": [S], "mean": float, "stderr": float (0 for one seed)}.
+    """
+    per_seed = np.asarray(returns, float).mean(axis=1)
+    S = len(per_seed)
+    stderr = float(per_seed.std(ddof=1) / np.sqrt(S)) if S > 1 else 0.0
+    return {"per_seed_mean": per_seed.tolist(), "mean": float(per_seed.mean()),
+            "stderr": stderr}
+
+
+# --------------------------------------------------------------------------- the host loop
+def env_fn_for(cfg) -> Callable[[], Any]:
+    """Builds the run's environments (its task, profile and timeout)."""
+    from sgrl import envs
+
+    overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
+    return lambda: envs.make(cfg.task, cfg.profile, **overrides)
+
+
+class Evaluator:
+    """Plays test episodes for S seeds with one jitted, vmapped act.
+
+    Args:
+      lcfg: the learner config of the params to evaluate (agent "lfd" for μ).
+      env_fn: builds one environment.
+      seeds: the S run seeds (episode seeds and acting keys derive from them).
+      memory_free: the policy takes no memory (self-taught μ).
+      act_fn: the pure `act_all` to jit (default `make_act_all`); tests pass it
+        wrapped in `chex.assert_max_traces`.
+    """
+
+    def __init__(self, lcfg: L.LearnerConfig, env_fn, seeds: list[int], *,
+                 memory_free: bool = False, act_fn: Callable | None = None):
+        self.seeds = [int(s) for s in seeds]
+        self.memory_free = memory_free
+        act_fn = act_fn or make_act_all(lcfg, memory_free)
+        self.act = jax.jit(act_fn, compiler_options=L.compiler_options("act"))
+        self.envs = EnvGroup(env_fn, self.seeds, TEST_STREAM)
+        self.keys = jnp.stack([jax.random.fold_in(jax.random.key(s), ACT_TAG)
+                               for s in self.seeds])
+
+    def run(self, params, memory: subgoals.Memory | None, episodes: int,
+            epsilon: float = EVAL_EPSILON) -> np.ndarray:
+        """Plays `episodes` test episodes per seed.
+
+        Args:
+          params: [S]-stacked parameters.
+          memory: the [S]-seeded memory (None when memory-free).
+          episodes: E, episodes per seed.
+          epsilon: exploration while testing (the paper's 0.05).
+
+        Returns:
+          f64[S, E], each episode's return, in episode-seed order.
+        """
+        envs, S = self.envs, len(self.seeds)
+        plan = [episode_seeds(s, episodes) for s in self.seeds]
+        returns = np.zeros((S, episodes))
+        done = np.zeros(S, int)
+        for i in range(S):
+            envs.reset(i, int(plan[i][0]))
+        step = 0
+        while (done < episodes).any():
+            actions, _ = self.act(params, memory, envs.obs, self.keys, step, epsilon)
+            _, _, term, trunc, finished = envs.step(np.asarray(actions), done < episodes)
+            for i in np.flatnonzero(term | trunc):
+                returns[i, done[i]] = finished[i]
+                done[i] += 1
+                if done[i] < episodes:
+                    envs.reset(i, int(plan[i][done[i]]))
+            step += 1
+        return returns
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def evaluate_trained(trained, episodes: int, *, which: str = "best",
+                     keeps: tuple[float, ...] = (1.0,), epsilon: float = EVAL_EPSILON
+                     ) -> dict[float, np.ndarray]:
+    """Test returns of a run's models, for each memory fraction in `keeps`.
+
+    Args:
+      trained: `sgrl.train.load_trained(run_dir)`.
+      episodes: E per seed.
+      which: "best" (each seed's best model) or "latest".
+      keeps: fractions of the trained memory's pairs kept (ignored by dqn/lfd).
+      epsilon: exploration while testing.
+
+    Returns:
+      {keep: f64[S, E]}.
+    """
+    params = {"best": trained.best_params, "latest": trained.params}[which]
+    seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
+    evaluator = Evaluator(trained.lcfg, env_fn_for(trained.cfg), seeds)
+    try:
+        out = {}
+        for keep in keeps:
+            memory = trained.memory
+            if trained.lcfg.agent == "ours" and keep < 1:
+                memory = memory.replace(mask=dropout_mask(np.asarray(memory.mask), seeds, keep))
+            out[keep] = evaluator.run(params, memory, episodes, epsilon)
+        return out
+    finally:
+        evaluator.close()
+
+
+# --------------------------------------------------------------------------- cached scores
+def read_json(path: str | os.PathLike) -> dict[str, Any] | None:
+    """A JSON file's object, or None when it is missing or torn."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def write_json(path: str | os.PathLike, obj: dict[str, Any]) -> None:
+    """Writes atomically (temp file + rename): a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def provenance(trained) -> dict[str, Any]:
+    """What a cached result depends on: the checkpoint step and each seed's best epoch."""
+    return {"checkpoint_step": int(trained.step),
+            "best_epoch": np.asarray(trained.best_epoch).tolist(),
+            "seeds": [trained.cfg.seed + i for i in range(trained.cfg.seeds)]}
+
+
+def is_current(cached: dict[str, Any] | None, trained, **settings) -> bool:
+    """True when `cached` was computed from this checkpoint with these settings."""
+    if cached is None:
+        return False
+    want = {**provenance(trained), **settings}
+    return all(cached.get(k) == v for k, v in want.items())
+
+
+def best_scores(run_dir: str | os.PathLike, episodes: int = 100,
+                epsilon: float = EVAL_EPSILON, trained=None) -> dict[str, Any]:
+    """Table 1's number for one run: each seed's best model over `episodes` test episodes.
+
+    Cached in `<run_dir>/eval_best.json`; recomputed only when the checkpoint, the
+    best epochs, `episodes` or `epsilon` changed.
+
+    Returns:
+      The JSON object: provenance, settings, "returns" [S][E], and `summarize`'s fields.
+    """
+    from sgrl.train import load_trained
+
+    path = Path(run_dir) / BEST_FILE
+    trained = trained or load_trained(run_dir)
+    cached = read_json(path)
+    if is_current(cached, trained, episodes=episodes, epsilon=epsilon):
+        return cached
+    start = time.perf_counter()
+    returns = evaluate_trained(trained, episodes, which="best", epsilon=epsilon)[1.0]
+    out = {**provenance(trained), "episodes": episodes, "epsilon": epsilon,
+           "task": trained.cfg.task, "agent": trained.cfg.agent, "params": "best",
+           "returns": returns.tolist(), **summarize(returns),
+           "eval_time": time.perf_counter() - start}
+    write_json(path, out)
+    return out
