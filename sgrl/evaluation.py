@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from sgrl import learner as L
@@ -81,15 +80,18 @@ def make_act_all(lcfg: L.LearnerConfig, memory_free: bool = False) -> Callable:
     """The seed-vmapped act, pure and un-jitted.
 
     Returns:
-      `act_all(params, memory, obs u8[S,h,w,1], base_keys key[S], counter i32[],
+      `act_all(params, memory, obs u8[S,h,w,1], seeds i32[S], counter i32[],
       epsilon f32[]) -> (actions i32[S], aux)`; with `memory_free` the memory
-      argument is ignored (pass None) and `lcfg.agent` must not need one.
+      argument is ignored (pass None) and `lcfg.agent` must not need one. The
+      acting key of seed s at step t is fold_in(fold_in(key(s), ACT_TAG), t), made
+      inside jit, so no key is passed in twice.
     """
     act = L.make_act(lcfg)
     axes = None if memory_free else subgoals.seed_axes(None)
 
-    def act_all(params, memory, obs, base_keys, counter, epsilon):
-        keys = jax.vmap(jax.random.fold_in, (0, None))(base_keys, counter)
+    def act_all(params, memory, obs, seeds, counter, epsilon):
+        keys = jax.vmap(lambda s: jax.random.fold_in(
+            jax.random.fold_in(jax.random.key(s), ACT_TAG), counter))(seeds)
         return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys, epsilon)
 
     return act_all
@@ -139,8 +141,7 @@ class Evaluator:
         act_fn = act_fn or make_act_all(lcfg, memory_free)
         self.act = jax.jit(act_fn, compiler_options=L.compiler_options("act"))
         self.envs = EnvGroup(env_fn, self.seeds, TEST_STREAM)
-        self.keys = jnp.stack([jax.random.fold_in(jax.random.key(s), ACT_TAG)
-                               for s in self.seeds])
+        self.seed_array = np.asarray(self.seeds, np.int32)
 
     def run(self, params, memory: subgoals.Memory | None, episodes: int,
             epsilon: float = EVAL_EPSILON) -> np.ndarray:
@@ -163,7 +164,7 @@ class Evaluator:
             envs.reset(i, int(plan[i][0]))
         step = 0
         while (done < episodes).any():
-            actions, _ = self.act(params, memory, envs.obs, self.keys, step, epsilon)
+            actions, _ = self.act(params, memory, envs.obs, self.seed_array, step, epsilon)
             _, _, term, trunc, finished = envs.step(np.asarray(actions), done < episodes)
             for i in np.flatnonzero(term | trunc):
                 returns[i, done[i]] = finished[i]

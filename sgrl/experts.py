@@ -650,11 +650,75 @@ class RandomPolicy:
         return int(self.rng.integers(self.num_actions))
 
 
-def make_expert(name: str, env, seed: int = 0) -> Policy:
-    """An expert policy by name: ``"scripted"`` (per task) or ``"random"``.
+DQN_PREFIX = "dqn:"
 
-    A trained expert (a later issue) plugs in here as another name returning a
-    ``policy(obs, privileged) -> int``.
+
+class TrainedPolicy:
+    """The greedy policy of one seed's best model in a trained sgrl run (the paper's expert).
+
+    Args:
+      run_dir: a run directory of `sgrl.train` (`config.json` + `checkpoints/`).
+      seed_index: which of the run's S seeds; None takes the seed with the highest
+        best evaluation return (the paper used its best DQN as the expert).
+
+    The policy is greedy; `collect` adds its own ε-exploration. An `ours` run works as
+    well (its memory as trained is used); the CLI name is `dqn:<run_dir>[@<seed_index>]`.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, seed_index: int | None = None):
+        import jax
+
+        from sgrl.learner import make_act
+        from sgrl.train import load_trained
+
+        trained = load_trained(run_dir)
+        S = trained.cfg.seeds
+        index = int(np.argmax(trained.best_return)) if seed_index is None else int(seed_index)
+        if not 0 <= index < S:
+            raise ValueError(f"{run_dir} has seeds 0..{S - 1}; got seed index {index}")
+        pick = lambda tree: jax.tree.map(lambda x: x[index], tree)  # noqa: E731
+        self.task, self.profile = trained.cfg.task, trained.cfg.profile
+        self.seed = trained.cfg.seed + index
+        self.best_return = float(trained.best_return[index])
+        self.params = pick(trained.best_params)
+        self.memory = (trained.memory.replace(mask=trained.memory.mask[index],
+                                              cache=trained.memory.cache[index])
+                       if trained.lcfg.agent == "ours" else None)
+        act = make_act(trained.lcfg)
+        # Greedy acting draws nothing, but `act` takes a key: it is made inside jit from
+        # the step counter, so no key is ever passed in twice (the key-reuse check).
+        seed = self.seed
+        self._act = jax.jit(lambda p, m, o, t: act(
+            p, m, o, jax.random.fold_in(jax.random.key(seed), t), 0.0))
+        self._steps = 0
+
+    def __call__(self, obs: np.ndarray, privileged: Any) -> int:
+        del privileged  # a learned expert sees the frame only
+        action, _ = self._act(self.params, self.memory, obs, self._steps)
+        self._steps += 1
+        return int(action)
+
+
+def parse_trained_name(name: str) -> tuple[str, int | None]:
+    """`"dqn:<run_dir>[@<seed_index>]"` -> (run_dir, seed_index or None)."""
+    spec = name[len(DQN_PREFIX):]
+    run_dir, at, index = spec.rpartition("@")
+    if at and index.isdigit():
+        return run_dir, int(index)
+    return spec, None
+
+
+def expert_label(name: str) -> str:
+    """The expert's short name for file names: `"dqn:runs/x"` -> `"dqn"`."""
+    return "dqn" if name.startswith(DQN_PREFIX) else name
+
+
+def make_expert(name: str, env, seed: int = 0) -> Policy:
+    """An expert policy by name: ``"scripted"`` (per task), ``"random"``, or a trained run.
+
+    ``"dqn:<run_dir>"`` loads the best model of a trained sgrl run (the seed with the
+    highest best evaluation return; ``"dqn:<run_dir>@<i>"`` picks seed index i) as a
+    greedy `TrainedPolicy`; the run must be of the env's task and profile.
     """
     if name == "scripted":
         from sgrl.scripted import scripted_expert
@@ -662,7 +726,15 @@ def make_expert(name: str, env, seed: int = 0) -> Policy:
         return scripted_expert(env.unwrapped.task)
     if name == "random":
         return RandomPolicy(int(env.action_space.n), seed)
-    raise ValueError(f"unknown expert {name!r}; valid experts: scripted, random")
+    if name.startswith(DQN_PREFIX):
+        policy = TrainedPolicy(*parse_trained_name(name))
+        task, profile = env.unwrapped.task.name, env.unwrapped.profile
+        if (policy.task, policy.profile) != (task, profile):
+            raise ValueError(f"expert {name!r} was trained on {policy.task} ({policy.profile}), "
+                             f"not on {task} ({profile})")
+        return policy
+    raise ValueError(f"unknown expert {name!r}; valid experts: scripted, random, "
+                     "dqn:<run_dir>[@<seed_index>]")
 
 
 def default_path(task: str, profile: str, expert: str) -> Path:
@@ -677,7 +749,7 @@ class Args:
     task: str = "basic"
     """Task name (basic, corridor, defend_center, health, predict_position)."""
     expert: str = "scripted"
-    """Expert policy: scripted or random."""
+    """Expert policy: scripted, random, or dqn:<run_dir>[@<seed_index>] (a trained run)."""
     profile: str = "paper"
     """Task settings profile: paper or vizdoom."""
     out: Path | None = None
@@ -727,7 +799,8 @@ def run(args: Args) -> Path | tuple[float, float]:
             max_pairs=args.pairs,
             epsilon=args.epsilon,
         )
-        path = save(args.out or default_path(args.task, args.profile, args.expert), dataset)
+        out = args.out or default_path(args.task, args.profile, expert_label(args.expert))
+        path = save(out, dataset)
         a = dataset.arrays
         print(
             f"wrote {path}: {len(a['pairs'])} pairs, {len(a['episode_starts'])} episodes, "
