@@ -5,15 +5,20 @@ conv32 3×3 → pool → conv64 2×2 → pool → dense H, ReLU after each). Con
 use SAME padding and pools VALID padding (flax's defaults), so an 80×80 frame
 becomes 39×39 → 19×19 → 9×9×64 before the dense layer.
 
-Two implementations of the same function share one parameter layout:
+Three formulations of the same function share one parameter layout:
 
-* ``impl="patches"`` (default): each convolution is an im2col of shifted slices
-  followed by one matmul, and the 3×3/2 max-pool is separable with a custom VJP.
-  Under ``jax.vmap`` over seeds the per-seed weights become a batch dimension
-  of a ``dot_general`` instead of a grouped convolution, which XLA's CPU backend
-  runs several times slower (see docs/method.md for the measurements).
+* ``impl="seed"`` (default): XLA's own convolutions (``seed_conv``), whose
+  forward, input gradient and weight gradient each run once per seed under
+  ``jax.vmap`` (``jax.custom_batching.custom_vmap``), instead of becoming a
+  grouped convolution, which XLA's CPU backend runs about 2× slower than the
+  same convolutions in turn; and the separable 3×3/2 max-pool with a custom VJP.
+* ``impl="patches"``: im2col of shifted slices + one matmul per convolution
+  (``patch_conv``), so the seed axis becomes a batch dimension of a
+  ``dot_general``; correct and cleanly partitionable, but memory-bound on CPU.
 * ``impl="conv"``: ``lax.conv_general_dilated`` and ``nn.max_pool``, the
   reference the tests compare against.
+
+docs/method.md has the measurements.
 """
 
 from collections.abc import Sequence
@@ -232,7 +237,7 @@ class ConvBlock(nn.Module):
 
     features: int
     kernel_size: int
-    impl: str = "patches"
+    impl: str = "seed"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -267,7 +272,7 @@ class Encoder(nn.Module):
     """
 
     hidden: int = 64
-    impl: str = "patches"
+    impl: str = "seed"
     channels: Sequence[int] = (32, 32, 64)
     kernels: Sequence[int] = (5, 3, 2)
     dtype: jnp.dtype = jnp.float32
