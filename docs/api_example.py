@@ -27,7 +27,7 @@ memory = refresh(state.params, memory)  # cache f32[S, F, 64], mask bool[S, N]
 
 # 4. One jitted, vmapped update over seeds, fed a NumPy batch [S, B, ...].
 update = jax.jit(jax.vmap(learner.make_update(cfg), in_axes=(0, 0, seed_axes)),
-                 donate_argnums=0)
+                 donate_argnums=0, compiler_options=learner.compiler_options("update"))
 u8 = lambda: rng.integers(0, 256, (S, B, 80, 80, 1), dtype=np.uint8)  # noqa: E731
 f32 = lambda: np.zeros((S, B, cfg.n_step), np.float32)  # noqa: E731
 batch = learner.Batch(obs=u8(), action=np.zeros((S, B), np.int32), obs_tp1=u8(),

@@ -4,7 +4,10 @@ Seeds are a vmap away (every leaf of ``TrainState`` gets a leading ``[S]``)::
 
     state = jax.vmap(functools.partial(init, cfg=cfg))(jax.random.split(key, S))
     update = jax.jit(jax.vmap(make_update(cfg), in_axes=(0, 0, seed_axes(memory))),
-                     donate_argnums=0)
+                     donate_argnums=0, compiler_options=compiler_options("update"))
+
+``compiler_options(kind)`` carries the XLA CPU settings measured by ``make bench``
+(per jit, so nothing global or environment-based is needed).
 
 ``cfg`` is static and hashable; everything that may differ between seeds (learning
 rate, γ, β, the target period, the TPG weight) is traced state: the learning rate
