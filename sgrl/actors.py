@@ -10,6 +10,10 @@ deterministic given both, so `restore` rebuilds it exactly after a restart.
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -24,16 +28,59 @@ class EngineFailure(RuntimeError):
     """An engine kept failing after MAX_RESTARTS restarts."""
 
 
+class Watchdog:
+    """Kills an engine that does not answer within `timeout` seconds.
+
+    A hung ViZDoom process blocks `make_action` forever; killing it turns the hang into
+    the engine error that `EnvGroup` already recovers from. One daemon thread per group
+    polls a deadline, so arming costs two attribute writes per call.
+    """
+
+    def __init__(self, timeout: float):
+        self.timeout = timeout
+        self.deadline: float | None = None
+        self.env = None
+        self.fired = 0
+        threading.Thread(target=self._watch, daemon=True).start()
+
+    def arm(self, env) -> None:
+        self.env, self.deadline = env, time.monotonic() + self.timeout
+
+    def disarm(self) -> None:
+        self.deadline = None
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(min(1.0, self.timeout / 4))
+            deadline, env = self.deadline, self.env
+            if deadline is None or time.monotonic() < deadline:
+                continue
+            pid = env.engine_pid() if hasattr(env, "engine_pid") else None
+            if pid is not None:
+                log.warning("ViZDoom engine (pid %d) did not answer for %.0f s; killing it",
+                            pid, self.timeout)
+                self.fired += 1
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            self.deadline = None
+
+
 class EnvGroup:
     """One environment per seed with episode bookkeeping.
 
     Args:
       env_fn: builds one environment (a `sgrl.envs.DoomEnv`).
       seeds: the run seed of each environment; `purpose` separates train from eval streams.
+      engine_timeout: seconds an engine may take to answer one call before it is killed
+        and restarted (a hang); None disables the watchdog.
     """
 
-    def __init__(self, env_fn: EnvFn, seeds: list[int], purpose: int):
+    def __init__(self, env_fn: EnvFn, seeds: list[int], purpose: int,
+                 engine_timeout: float | None = 60.0):
         self.env_fn = env_fn
+        self.watchdog = Watchdog(engine_timeout) if engine_timeout else None
         self.envs = [env_fn() for _ in seeds]
         self.seed_seqs = [np.random.SeedSequence([int(s), purpose]) for s in seeds]
         self.rngs = [np.random.default_rng(ss) for ss in self.seed_seqs]
@@ -67,6 +114,8 @@ class EnvGroup:
 
         for attempt in range(MAX_RESTARTS + 1):
             try:
+                if self.watchdog is not None:
+                    self.watchdog.arm(self.envs[i])
                 if attempt:
                     self._rebuild(i)
                 return call()
@@ -80,6 +129,9 @@ class EnvGroup:
                 log.warning("ViZDoom engine of environment %d failed (%s: %s); restarting it "
                             "and redoing episode seed %d from its %d actions", i,
                             type(e).__name__, e, self.episode_seed[i], len(self.actions[i]))
+            finally:
+                if self.watchdog is not None:
+                    self.watchdog.disarm()
         raise AssertionError("unreachable")
 
     def _rebuild(self, i: int) -> None:

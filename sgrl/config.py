@@ -92,6 +92,8 @@ class Config:
     """Checkpoints kept on disk."""
     run_dir: str = ""
     """Run directory ('' means runs/<task>-<agent>-<preset>); the same command resumes it."""
+    engine_timeout: float = 60.0
+    """Seconds a ViZDoom engine may take to answer one call before it is restarted (a hang)."""
     nan_policy: str = "stop"
     """What a non-finite loss or parameter does: `stop` the run, or `skip` the update."""
     plot: bool = True
@@ -174,6 +176,7 @@ def _check(cfg: Config) -> None:
         (cfg.keep_checkpoints >= 2, "keep_checkpoints",
          "must be >= 2 (a corrupted latest checkpoint falls back to the one before)"),
         (cfg.nan_policy in ("stop", "skip"), "nan_policy", "must be 'stop' or 'skip'"),
+        (cfg.engine_timeout > 0, "engine_timeout", "must be > 0 seconds"),
     ]
     bad = [f"--{name.replace('_', '-')} {why}" for ok, name, why in rules if not ok]
     if bad:

@@ -196,8 +196,8 @@ class Run:
         self.seeds = [cfg.seed + i for i in range(cfg.seeds)]
         overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
         env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
-        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM)
-        self.eval_envs = EnvGroup(env_fn, self.seeds, EVAL_STREAM)
+        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM, cfg.engine_timeout)
+        self.eval_envs = EnvGroup(env_fn, self.seeds, EVAL_STREAM, cfg.engine_timeout)
         # The same evaluation episodes at every epoch: curves measure the agent, not the draw.
         self.eval_seeds = [[int(r.integers(2**31 - 1)) for _ in range(cfg.eval_episodes)]
                            for r in self.eval_envs.rngs]

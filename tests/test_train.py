@@ -147,22 +147,26 @@ def test_a_run_directory_of_another_config_is_refused(reference, expert_file):
     assert {p: p.read_bytes() for p in reference.rglob("*") if p.is_file()} == before
 
 
-def test_a_killed_engine_is_restarted_and_changes_nothing_else(reference, tmp_path,
+@pytest.mark.parametrize("fault", ["crash", "hang"])
+def test_a_failed_engine_is_restarted_and_changes_nothing_else(fault, reference, tmp_path,
                                                                expert_file):
+    """A killed engine (crash) or a stopped one (hang, caught by the watchdog) is restarted."""
     import psutil
 
-    run = tmp_path / "crash"
-    proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    run = tmp_path / fault
+    proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3",
+                     "--engine-timeout", "5"))
     deadline = time.time() + 300
     while time.time() < deadline and not (run / "checkpoints" / "24").exists():
         time.sleep(0.2)
     # The first engine started is seed 0's training environment.
     engines = sorted((p for p in psutil.Process(proc.pid).children(recursive=True)
                       if "vizdoom" in p.name()), key=lambda p: p.create_time())
-    engines[0].kill()
+    engines[0].kill() if fault == "crash" else engines[0].suspend()
     out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, out
     assert "restarting it and redoing episode seed" in out
+    assert ("did not answer for 5 s" in out) == (fault == "hang")
     lines, ref = det(run), det(reference)
     assert [m["env_restarts"] for m in lines if m["epoch"] == 2] == [1, 0]
     strip = lambda ms: [{k: v for k, v in m.items() if k != "env_restarts"} for m in ms]  # noqa: E731
