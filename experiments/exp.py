@@ -30,15 +30,21 @@ def parse(argv: list[str]) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sgrl.actors import EngineFailure
+    from sgrl.checkpoint import CheckpointError
+    from sgrl.experts import DatasetError
     from sgrl.train import RunError, Stopped, train
 
     argv = sys.argv[1:] if argv is None else argv
     try:
         cfg = parse(argv)
         train(cfg)
-    except (ConfigError, RunError) as e:
+    except (ConfigError, RunError, DatasetError) as e:  # bad input: nothing was done
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except (CheckpointError, EngineFailure) as e:  # the machine failed; resumable
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     except Stopped as e:
         print(f"sgrl: {e}", file=sys.stderr)
         return 128 + e.signum

@@ -34,7 +34,8 @@ class Checkpointer:
     def __init__(self, run_dir: str | os.PathLike, keep: int):
         self.directory = Path(run_dir).absolute() / "checkpoints"
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False)
+            max_to_keep=keep, create=True, enable_async_checkpointing=False,
+            cleanup_tmp_directories=True)  # a save cut short leaves a temporary directory
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def steps(self) -> list[int]:
@@ -45,8 +46,16 @@ class Checkpointer:
         args = ocp.args.Composite(state=ocp.args.StandardSave(state),
                                   replay=ocp.args.StandardSave(replay),
                                   host=ocp.args.JsonSave(host))
-        self.manager.save(step, args=args, force=True)
-        self.manager.wait_until_finished()
+        try:
+            self.manager.save(step, args=args, force=True)
+            self.manager.wait_until_finished()
+        except Exception as e:  # a full disk, a vanished directory: orbax wraps them variously
+            steps = [s for s in self.steps() if s != step]
+            previous = f"step {steps[-1]}" if steps else "none"
+            raise CheckpointError(
+                f"writing checkpoint step {step} under {self.directory} failed "
+                f"({type(e).__name__}: {e}). The previous checkpoint ({previous}) is intact. "
+                "Free disk space and run the same command to resume from it.") from e
 
     def restore(self, abstract_state: Any, abstract_replay: dict[str, Any] | None
                 ) -> tuple[int, Any, dict[str, Any], dict[str, Any], list[str]] | None:

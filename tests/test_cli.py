@@ -44,3 +44,25 @@ def test_resolve_fills_task_defaults_and_variants():
 def test_readme_shows_the_api_example_that_the_tests_run():
     example = (ROOT / "docs" / "api_example.py").read_text()
     assert example in (ROOT / "README.md").read_text()
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("truncate", "truncated"),
+    ("top_k", "--top-k 100000 exceeds the"),
+    ("task", "task"),
+])
+def test_bad_expert_data_exits_2_and_touches_nothing(damage, message, tmp_path, capsys,
+                                                      expert_file):
+    path = tmp_path / "expert.npz"
+    data = expert_file.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if damage == "truncate" else data)
+    argv = ["smoke", "--expert", str(path), "--run-dir", str(tmp_path / "run")]
+    if damage == "top_k":
+        argv += ["--top-k", "100000"]
+    if damage == "task":
+        argv += ["--task", "defend_center"]
+    before = path.read_bytes()
+    assert exp.main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert path.read_bytes() == before and not (tmp_path / "run").exists()

@@ -66,3 +66,31 @@ def test_a_truncated_latest_checkpoint_falls_back_to_the_one_before(tmp_path, ex
     assert [m["epoch"] for m in lines] == [0, 1, 2, 3]
     det = lambda ms: [deterministic_fields(m) for m in ms]  # noqa: E731
     assert det(lines[:3]) == det(full)
+
+
+def test_a_full_disk_during_a_checkpoint_stops_the_run_and_keeps_the_previous_one(
+        monkeypatch, tmp_path, expert_file):
+    import errno
+
+    import orbax.checkpoint as ocp
+
+    from sgrl.checkpoint import CheckpointError
+
+    cfg = dataclasses.replace(preset("smoke"), expert=str(expert_file),
+                              run_dir=str(tmp_path / "r"), plot=False)
+    save = ocp.CheckpointManager.save
+    calls = {"n": 0}
+
+    def full_disk(self, step, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(self, step, *args, **kwargs)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
+    with pytest.raises(CheckpointError, match=r"step 48 .*No space left on device.*previous "
+                       r"checkpoint \(step 24\) is intact"):
+        train(cfg)
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save)
+    _, lines = train(cfg)  # the same command resumes from step 24
+    assert [m["epoch"] for m in lines] == [0, 1]
