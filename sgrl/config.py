@@ -109,7 +109,7 @@ def preset(name: str) -> Config:
         return Config(preset="paper")
     if name == "cpu":
         # Chosen by measurement on 2 cores (README, "The cpu preset").
-        return Config(preset="cpu", epochs=40, eps_decay=0.9, eval_episodes=5)
+        return Config(preset="cpu", epochs=40, update_every=2, eps_decay=0.9, eval_episodes=5)
     if name == "smoke":
         return Config(preset="smoke", epochs=2, steps_per_epoch=24, batch_size=8,
                       replay_capacity=256, target_period=10, eval_episodes=1, timeout=60,

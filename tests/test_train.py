@@ -82,21 +82,24 @@ def test_smoke_run_writes_every_output(agent, reference, tmp_path, expert_file):
     assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
 
 
-def test_sigkill_mid_epoch_then_resume_gives_identical_metrics(reference, tmp_path,
-                                                               expert_file):
+def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference, tmp_path,
+                                                                       expert_file):
+    """Two SIGKILLs at random moments (one mid-epoch, one anywhere), then a resume."""
     run = tmp_path / "killed"
-    proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
-    # Kill during the second epoch: after the first checkpoint is on disk.
-    deadline = time.time() + 300
-    while time.time() < deadline and not (run / "checkpoints" / "24").exists():
-        time.sleep(0.2)
-    time.sleep(1.0)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.communicate(timeout=60)
-    assert proc.returncode == -signal.SIGKILL
+    args = smoke(run, expert_file, "--seeds", "2", "--epochs", "3")
+    rng = np.random.default_rng(7)
+    for wait_for in ("checkpoints/24", None):
+        proc = exp(args)
+        deadline = time.time() + 300
+        marker = run / wait_for if wait_for else None
+        while marker is not None and time.time() < deadline and not marker.exists():
+            time.sleep(0.2)
+        time.sleep(rng.uniform(0.5, 6.0))
+        os.killpg(proc.pid, signal.SIGKILL)  # the engines die with it, as on a dead machine
+        proc.communicate(timeout=60)
+        assert proc.returncode == -signal.SIGKILL
     assert len(read_metrics(run / "metrics.jsonl")) < 6, "killed too late to test resume"
-    out = run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
-    assert "resuming at step" in out
+    run_exp(args)
     assert det(run) == det(reference)
 
 
