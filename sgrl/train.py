@@ -13,6 +13,7 @@ so a killed run resumes to the same metrics, line for line.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -38,6 +39,9 @@ TRAIN_STREAM, EVAL_STREAM, DROP_STREAM = 1, 2, 4  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
 RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints")
+# Where an epoch's wall time goes; `host_time` in metrics.jsonl is the rest (replay
+# sampling and writes, guidance bookkeeping, logging, Python).
+TIMERS = ("env_time", "act_time", "update_time", "refresh_time", "eval_time")
 
 
 class RunError(RuntimeError):
@@ -227,7 +231,7 @@ class Run:
         self.best_params = jax.tree.map(jnp.copy, self.state.params)
         self.best_return = np.full(cfg.seeds, -np.inf)
         self.best_epoch = np.full(cfg.seeds, -1)
-        self.timers = dict(env_time=0.0, learner_time=0.0)
+        self.timers = dict.fromkeys(TIMERS, 0.0)
 
     def _new_epoch_accumulators(self) -> None:
         self.update_metrics: list[dict[str, Any]] = []
@@ -239,17 +243,15 @@ class Run:
     def act_step(self) -> None:
         """One environment step for every seed, stored in the replay."""
         cfg, envs_ = self.cfg, self.train_envs
-        t0 = time.perf_counter()
         eps = epsilon(cfg, self.t // cfg.steps_per_epoch)
-        actions, aux = self.learner.act(self.state.params, self.memory, envs_.obs,
-                                        self.act_keys, self.t, eps)
-        if self.learner.uses_memory and self.pending.any():
-            self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
-        actions = np.asarray(actions)
-        t1 = time.perf_counter()
-        next_obs, reward, term, trunc, finished = envs_.step(actions)
-        self.timers["env_time"] += time.perf_counter() - t1
-        self.timers["learner_time"] += t1 - t0
+        with self.timed("act_time"):
+            actions, aux = self.learner.act(self.state.params, self.memory, envs_.obs,
+                                            self.act_keys, self.t, eps)
+            if self.learner.uses_memory and self.pending.any():
+                self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
+            actions = np.asarray(actions)
+        with self.timed("env_time"):
+            next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
         ended = term | trunc
         if self.learner.uses_memory:
@@ -259,9 +261,8 @@ class Run:
                 self._store_guidance(aux["phi"], phi_final, aux["g"], ended)
         for i in np.flatnonzero(ended):
             self.train_returns[i].append(float(finished[i]))
-            t1 = time.perf_counter()
-            envs_.reset(i)
-            self.timers["env_time"] += time.perf_counter() - t1
+            with self.timed("env_time"):
+                envs_.reset(i)
         if ended.any():
             self.replay.start(envs_.obs, ended)
 
@@ -277,14 +278,14 @@ class Run:
         cfg = self.cfg
         if self.t % cfg.update_every or self.replay.size().min() < cfg.batch_size:
             return
-        t0 = time.perf_counter()
         refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
         if refresh_due and self.learner.uses_memory:
-            self.memory = self.learner.refresh(self.state.params, self.memory)
+            self.refresh_memory()
         batch = self._expert_batch() if self.expert_actions is not None else \
             self.replay.sample(cfg.batch_size)
-        self.state, metrics, finite = self.learner.update(self.state, batch, self.memory)
-        finite = np.asarray(finite)
+        with self.timed("update_time"):
+            self.state, metrics, finite = self.learner.update(self.state, batch, self.memory)
+            finite = np.asarray(finite)  # the host waits for the update here
         self.updates += 1
         if not finite.all():
             self._non_finite(~finite)
@@ -292,7 +293,20 @@ class Run:
         else:
             metrics["nan_skipped"] = jnp.zeros(len(self.seeds), jnp.float32)
         self.update_metrics.append(metrics)
-        self.timers["learner_time"] += time.perf_counter() - t0
+
+    def refresh_memory(self) -> None:
+        with self.timed("refresh_time"):
+            self.memory = self.learner.refresh(self.state.params, self.memory)
+            jax.block_until_ready(self.memory.cache)
+
+    @contextlib.contextmanager
+    def timed(self, name: str):
+        """Adds the wall time of the block to `timers[name]` (reported, never read)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[name] += time.perf_counter() - t0
 
     def _non_finite(self, bad: np.ndarray) -> None:
         seeds = [self.seeds[i] for i in np.flatnonzero(bad)]
@@ -368,7 +382,7 @@ class Run:
             line.update(epoch_time=epoch_time, wall_time=wall_time,
                         env_steps_per_s=env_steps * len(self.seeds) / epoch_time,
                         updates_per_s=len(self.update_metrics) * len(self.seeds) / epoch_time,
-                        **{k: v for k, v in self.timers.items()})
+                        host_time=epoch_time - sum(self.timers.values()), **self.timers)
             lines.append(line)
         return lines
 
@@ -534,7 +548,7 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                 if run.t % spe == 0:
                     epoch_start = time.perf_counter()
                     if run.learner.uses_memory and cfg.memory_refresh == 0:
-                        run.memory = run.learner.refresh(run.state.params, run.memory)
+                        run.refresh_memory()
                 run.act_step()
                 run.t += 1
                 run.learn_step()
@@ -550,6 +564,7 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                     run.save()
         _restore_signals(handlers)
         board.close()
+        print(f"sgrl: {_memory_report(cfg.seeds)}")
         if run.stop_signal is not None:
             if run.t not in run.checkpointer.steps():  # (a stop right after an epoch's save)
                 run.save()
@@ -562,12 +577,13 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
 def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: MetricsLog,
                   board: TensorBoard) -> list[dict[str, Any]]:
     cfg = run.cfg
-    eval_returns = run.evaluate(epoch)
+    with run.timed("eval_time"):
+        eval_returns = run.evaluate(epoch)
     run.track_best(epoch, eval_returns)
     now = time.perf_counter()
     lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
     run._new_epoch_accumulators()
-    run.timers = dict(env_time=0.0, learner_time=0.0)
+    run.timers = dict.fromkeys(TIMERS, 0.0)
     log.write(lines)
     board.write(lines)
     if cfg.plot:
@@ -577,6 +593,19 @@ def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: M
           f"{cfg.seeds} seed(s)), eps {lines[0]['epsilon']:.3f}, "
           f"{lines[0]['env_steps_per_s']:.0f} env steps/s", flush=True)
     return lines
+
+
+def _memory_report(num_seeds: int) -> str:
+    """Peak resident memory of the trainer, and the engines' current memory."""
+    import resource
+
+    import psutil
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    engines = sum(c.memory_info().rss for c in psutil.Process().children(recursive=True)
+                  if "vizdoom" in c.name()) / 2**20
+    return (f"peak memory {peak:.0f} MiB in the trainer ({peak / num_seeds:.0f} MiB per seed, "
+            f"shared parts included), {engines:.0f} MiB in the engines")
 
 
 def _catch_stop_signals(run: Run) -> dict:
