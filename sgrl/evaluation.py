@@ -265,3 +265,49 @@ def best_scores(run_dir: str | os.PathLike, episodes: int = 100,
            "eval_time": time.perf_counter() - start}
     write_json(path, out)
     return out
+
+
+DROPOUT_FILE = "dropout.json"
+DROPOUT_KEEPS = (1.0, 0.5, 0.1)
+
+
+def memory_dropout(run_dir: str | os.PathLike, episodes: int = 100,
+                   keeps: tuple[float, ...] = DROPOUT_KEEPS, epsilon: float = EVAL_EPSILON,
+                   trained=None) -> dict[str, Any]:
+    """Table 2's memory-dropout rows for one `ours` run: the best models with a fraction
+    of the trained memory's pairs kept at test time (`dropout_mask`).
+
+    Cached in `<run_dir>/dropout.json`. The 100% row is `best_scores` itself (same
+    params, memory, episodes and acting keys), read from its cache.
+
+    Returns:
+      The JSON object: provenance, settings, "keeps" {str(keep): {"returns" [S][E],
+      "pairs_kept" [S], summarize's fields}}.
+    """
+    from sgrl.train import load_trained
+
+    path = Path(run_dir) / DROPOUT_FILE
+    trained = trained or load_trained(run_dir)
+    settings = dict(episodes=episodes, epsilon=epsilon, keep_fractions=list(keeps))
+    cached = read_json(path)
+    if is_current(cached, trained, **settings):
+        return cached
+    if trained.lcfg.agent != "ours":
+        raise ValueError(f"{run_dir} is a {trained.cfg.agent} run: it has no memory to drop")
+    start = time.perf_counter()
+    seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
+    full = best_scores(run_dir, episodes, epsilon, trained)
+    rest = evaluate_trained(trained, episodes, which="best",
+                            keeps=tuple(k for k in keeps if k < 1), epsilon=epsilon)
+    mask = np.asarray(trained.memory.mask)
+    rows = {}
+    for keep in keeps:
+        returns = np.asarray(full["returns"]) if keep >= 1 else rest[keep]
+        kept = mask if keep >= 1 else dropout_mask(mask, seeds, keep)
+        rows[str(keep)] = {"returns": returns.tolist(), "pairs_kept": kept.sum(1).tolist(),
+                           **summarize(returns)}
+    out = {**provenance(trained), **settings, "task": trained.cfg.task,
+           "agent": trained.cfg.agent, "params": "best", "keeps": rows,
+           "eval_time": time.perf_counter() - start}
+    write_json(path, out)
+    return out
