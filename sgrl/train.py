@@ -489,8 +489,7 @@ def load_trained(run_dir: str | os.PathLike) -> Trained:
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     memory, _ = load_memory(cfg, seeds)
     lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
-    keys = jnp.stack([jax.random.key(s) for s in seeds])
-    state = jax.vmap(lambda k: L.init(k, lcfg))(keys)
+    state = jax.vmap(lambda k: L.init(k, lcfg))(jax.vmap(jax.random.key)(jnp.asarray(seeds)))
     target = {"train": state, "cache": memory.cache, "mask": memory.mask,
               "best_params": state.params}
     checkpointer = Checkpointer(run_dir, cfg.keep_checkpoints)

@@ -3,7 +3,6 @@
 import json
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 import scipy.stats
@@ -41,13 +40,10 @@ def test_normalize_anchors():
 def paper_runs(expert_file, tmp_path_factory):
     """`make paper` (smoke, basic, ours + dqn, 1 seed, 2 epochs) into a temporary root."""
     root = tmp_path_factory.mktemp("paper")
-    # sgrl.train.load_trained stacks unsplit keys, which the key-reuse checker that
-    # conftest turns on rejects (reported); evaluation itself passes it.
-    with jax.debug_key_reuse(False):
-        rc = paper.main(["--tasks", "basic", "--seeds", "1", "--preset", "smoke",
-                         "--agents", "ours,dqn", "--root", str(root),
-                         "--expert-dir", str(Path(expert_file).parent), "--eval-episodes", "3",
-                         "--selfteach-steps", "10", "--no-plot"])
+    rc = paper.main(["--tasks", "basic", "--seeds", "1", "--preset", "smoke",
+                     "--agents", "ours,dqn", "--root", str(root),
+                     "--expert-dir", str(Path(expert_file).parent), "--eval-episodes", "3",
+                     "--selfteach-steps", "10", "--no-plot"])
     assert rc == 0
     return root / "smoke"
 
@@ -57,8 +53,7 @@ def test_report_matches_its_sources(paper_runs, tmp_path, monkeypatch, capsys):
     from sgrl import evaluation
 
     out = tmp_path / "results"
-    with jax.debug_key_reuse(False):
-        tables = report.report(report.Args(runs=str(paper_runs), out=str(out), episodes=3))
+    tables = report.report(report.Args(runs=str(paper_runs), out=str(out), episodes=3))
     for name in ("curves_basic.png", "table1.md", "table2.md", "aggregate.md"):
         assert (out / name).stat().st_size > 0, name
     t1, t2 = tables["table1"], tables["table2"]
@@ -95,13 +90,12 @@ def test_report_matches_its_sources(paper_runs, tmp_path, monkeypatch, capsys):
         raise AssertionError("re-evaluated a cached result")
 
     monkeypatch.setattr(evaluation, "evaluate_trained", refuse)
-    with jax.debug_key_reuse(False):
-        again = report.report(report.Args(runs=str(paper_runs), out=str(out), episodes=3))
-        assert again["table1"] == t1
-        capsys.readouterr()
-        assert paper.main(["--tasks", "basic", "--preset", "smoke", "--agents", "ours,dqn",
-                           "--root", str(paper_runs.parent), "--eval-episodes", "3",
-                           "--selfteach-steps", "10"]) == 0
+    again = report.report(report.Args(runs=str(paper_runs), out=str(out), episodes=3))
+    assert again["table1"] == t1
+    capsys.readouterr()
+    assert paper.main(["--tasks", "basic", "--preset", "smoke", "--agents", "ours,dqn",
+                       "--root", str(paper_runs.parent), "--eval-episodes", "3",
+                       "--selfteach-steps", "10"]) == 0
     assert "finished (2 epochs)" in capsys.readouterr().out
 
 
