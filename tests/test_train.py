@@ -103,15 +103,19 @@ def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference
     assert det(run) == det(reference)
 
 
-def test_sigint_checkpoints_and_resumes(reference, tmp_path, expert_file):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_and_sigterm_checkpoint_and_resume(signum, reference, tmp_path, expert_file):
     run = tmp_path / "interrupted"
     proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     deadline = time.time() + 300
     while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C does: the engines get it too
+    if signum == signal.SIGINT:
+        os.killpg(proc.pid, signum)  # as Ctrl-C does: the engines get it too
+    else:
+        proc.send_signal(signum)  # as a scheduler does
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 130, out
+    assert proc.returncode == 128 + signum, out
     assert "checkpoint saved" in out
     run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     assert det(run) == det(reference)
