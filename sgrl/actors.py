@@ -141,12 +141,7 @@ class EnvGroup:
         except Exception:  # the old engine is gone; closing it may fail in any way
             pass
         self.envs[i] = self.env_fn()
-        actions, self.actions[i], self.returns[i] = self.actions[i], [], 0.0
-        self.obs[i], _ = self.envs[i].reset(seed=int(self.episode_seed[i]))
-        for a in actions:
-            self.obs[i], r, *_ = self.envs[i].step(int(a))
-            self.actions[i].append(int(a))
-            self.returns[i] += r
+        self._replay(i, int(self.episode_seed[i]), self.actions[i])
 
     def reset_all(self) -> None:
         for i in range(len(self)):
@@ -199,8 +194,16 @@ class EnvGroup:
         self.restarts[:] = state["restarts"]
 
     def replay_episode(self, i: int, seed: int, actions: list[int]) -> None:
-        """Re-runs environment i's episode from its seed through `actions`."""
-        self.reset(i, seed)
+        """Re-runs environment i's episode from its seed through `actions` (engine-guarded)."""
+        actions = [int(a) for a in actions]
+        self._guarded(i, lambda: self._replay(i, seed, actions))
+
+    def _replay(self, i: int, seed: int, actions: list[int]) -> None:
+        """The one way an episode in progress is rebuilt: reset to `seed`, redo `actions`."""
+        actions = list(actions)  # may be self.actions[i], which is rebuilt below
+        self.episode_seed[i] = seed
+        self.actions[i], self.returns[i] = [], 0.0
+        self.obs[i], _ = self.envs[i].reset(seed=seed)
         for a in actions:
             self.obs[i], r, term, trunc, _ = self.envs[i].step(int(a))
             self.actions[i].append(int(a))
