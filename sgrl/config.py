@@ -76,8 +76,9 @@ class Config:
     """Evaluation episodes per seed at the end of each epoch."""
     eval_epsilon: float = 0.05
     """Exploration rate during evaluation."""
-    memory_refresh: int = 0
-    """Updates between re-encodings of the expert memory (0: once per epoch; 1: exact)."""
+    memory_refresh: int | None = None
+    """Updates between re-encodings of the expert memory (0: once per epoch; 1: exact,
+    every update). None: 1 on a GPU, where a refresh is cheap, else 0."""
     memory_keep: float = 1.0
     """Fraction of expert pairs kept (ours-half-data sets 0.5)."""
     top_k: int = 5
@@ -94,6 +95,9 @@ class Config:
     """Run directory ('' means runs/<task>-<agent>-<preset>); the same command resumes it."""
     engine_timeout: float = 60.0
     """Seconds a ViZDoom engine may take to answer one call before it is restarted (a hang)."""
+    devices: int = 0
+    """Devices the seeds are sharded over (0: as many as divide --seeds; see README,
+    "Scale-out"). Several processes (jax.distributed) always use all devices."""
     nan_policy: str = "stop"
     """What a non-finite loss or parameter does: `stop` the run, or `skip` the update."""
     plot: bool = True
@@ -130,6 +134,10 @@ def resolve(cfg: Config) -> Config:
     defaults = TASK_DEFAULTS[task.name]
     filled = {k: (defaults[k] if getattr(cfg, k) is None else getattr(cfg, k))
               for k in defaults}
+    if cfg.memory_refresh is None:
+        from sgrl import parallel  # (starts JAX's runtime: after jax.distributed, if any)
+
+        filled["memory_refresh"] = 1 if parallel.backend() == "gpu" else 0
     if cfg.agent == "ours-no-guidance":
         filled["beta"] = 0.0
     if cfg.agent == "ours-half-data":
@@ -168,7 +176,9 @@ def _check(cfg: Config) -> None:
         (0 < cfg.eps_decay <= 1, "eps_decay", "must lie in (0, 1]"),
         (cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1"),
         (0 <= cfg.eval_epsilon <= 1, "eval_epsilon", "must lie in [0, 1]"),
-        (cfg.memory_refresh >= 0, "memory_refresh", "must be >= 0 (0: once per epoch)"),
+        (cfg.devices >= 0, "devices", "must be >= 0 (0: automatic)"),
+        (cfg.memory_refresh is not None and cfg.memory_refresh >= 0, "memory_refresh",
+         "must be >= 0 (0: once per epoch)"),
         (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),
         (cfg.top_k >= 1, "top_k", "must be >= 1"),
         (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),

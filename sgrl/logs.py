@@ -40,18 +40,27 @@ def read_metrics(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 
 class MetricsLog:
-    """Appends metrics lines; on resume keeps only the epochs the checkpoint covers."""
+    """Appends metrics lines; on resume keeps only the epochs the checkpoint covers.
 
-    def __init__(self, run_dir: str | os.PathLike, resume_epoch: int):
+    With `write=False` (every process but the first of a multi-host run) the lines are
+    kept in memory only: one process owns the file.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, resume_epoch: int, write: bool = True):
         self.path = Path(run_dir) / "metrics.jsonl"
+        self.writes = write
         kept = [m for m in read_metrics(self.path) if m["epoch"] < resume_epoch]
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(json.dumps(m) + "\n" for m in kept))
-        os.replace(tmp, self.path)
+        if write:
+            tmp = self.path.with_suffix(".jsonl.tmp")
+            tmp.write_text("".join(json.dumps(m) + "\n" for m in kept))
+            os.replace(tmp, self.path)
         self.lines = kept
 
     def write(self, lines: Iterable[dict[str, Any]]) -> None:
         lines = list(lines)
+        if not self.writes:
+            self.lines.extend(lines)
+            return
         with self.path.open("a") as f:
             for line in lines:
                 f.write(json.dumps(_plain(line)) + "\n")

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sgrl import learner as L
-from sgrl import subgoals
+from sgrl import parallel, subgoals
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, ConfigError, learner_agent, resolve
@@ -38,7 +38,8 @@ from sgrl.replay import Replay
 TRAIN_STREAM, EVAL_STREAM, DROP_STREAM = 1, 2, 4  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
-RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints")
+# The device count changes float rounding only (README, "Scale-out").
+RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints", "devices")
 # Where an epoch's wall time goes; `host_time` in metrics.jsonl is the rest (replay
 # sampling and writes, guidance bookkeeping, logging, Python).
 TIMERS = ("env_time", "act_time", "update_time", "refresh_time", "eval_time")
@@ -85,6 +86,29 @@ def prepare_run_dir(cfg: Config) -> bool:
     return False
 
 
+def _prepare_run_dir_once(cfg: Config, mesh: parallel.SeedMesh) -> bool:
+    """`prepare_run_dir` in the first process; every process gets its answer or error."""
+    outcome: list = [None, None]
+    if mesh.primary:
+        try:
+            outcome[0] = prepare_run_dir(cfg)
+        except RunError as e:
+            outcome[1] = str(e)
+    resume, error = mesh.gather_json(outcome)[0]
+    if error is not None:
+        raise RunError(error)
+    return bool(resume)
+
+
+def _host_of_process(host: dict, mesh: parallel.SeedMesh) -> dict:
+    """This process's record in a checkpoint's host state (older ones hold one, unwrapped)."""
+    records = host.get("processes", [host])
+    if len(records) != mesh.processes:
+        raise RunError(f"the checkpoint was written by {len(records)} process(es); resume it "
+                       f"with as many (this run has {mesh.processes})")
+    return records[mesh.process]
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -127,14 +151,19 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
 
 
 class Learner:
-    """The jitted, seed-vmapped learner functions of one run."""
+    """The jitted, seed-vmapped learner functions of one run, shard-parallel over `mesh`.
 
-    def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory):
+    Each is `jit(shard_map(vmap(f)))`: every device runs the vmap over its own block of
+    seeds; the pure functions of `sgrl.learner` are used unchanged.
+    """
+
+    def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory,
+                 mesh: parallel.SeedMesh):
         axes = subgoals.seed_axes(memory)
         self.uses_memory = lcfg.agent == "ours"
-        self.update = jax.jit(jax.vmap(_finite_or_unchanged(L.make_update(lcfg)),
-                                       in_axes=(0, 0, axes)),
-                              donate_argnums=0, compiler_options=L.compiler_options("update"))
+        update = jax.vmap(_finite_or_unchanged(L.make_update(lcfg)), in_axes=(0, 0, axes))
+        self.update = jax.jit(mesh.shard_map(update, (0, 0, axes), 0), donate_argnums=0,
+                              compiler_options=L.compiler_options("update"))
         act = L.make_act(lcfg)
 
         def act_all(params, memory, obs, base_keys, counter, epsilon):
@@ -142,10 +171,12 @@ class Learner:
             return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys,
                                                                   epsilon)
 
-        self.act = jax.jit(act_all, compiler_options=L.compiler_options("act"))
+        self.act = jax.jit(mesh.shard_map(act_all, (0, axes, 0, 0, None, None), 0),
+                           compiler_options=L.compiler_options("act"))
         enc = L.encoder(lcfg, lcfg.act_impl)
-        self.encode = jax.jit(jax.vmap(lambda p, o: enc.apply(p["encoder"], o[None])[0]))
-        self.guidance = jax.jit(jax.vmap(L.guidance_reward))
+        encode = jax.vmap(lambda p, o: enc.apply(p["encoder"], o[None])[0])
+        self.encode = jax.jit(mesh.shard_map(encode, 0, 0))
+        self.guidance = jax.jit(mesh.shard_map(jax.vmap(L.guidance_reward), 0, 0))
         refresh = L.make_refresh(lcfg)
 
         def refresh_seeds(params, memory):
@@ -157,7 +188,8 @@ class Learner:
 
             return memory.replace(cache=jax.lax.map(one, (params, memory.mask)))
 
-        self.refresh = jax.jit(refresh_seeds, compiler_options=L.compiler_options("refresh"))
+        self.refresh = jax.jit(mesh.shard_map(refresh_seeds, (0, axes), axes),
+                               compiler_options=L.compiler_options("refresh"))
 
 
 def _finite_or_unchanged(update):
@@ -202,11 +234,16 @@ class Run:
 
         self.cfg = cfg
         # Everything that can refuse the run comes before the run directory is touched.
-        self.memory, self.expert_actions = load_memory(cfg, [cfg.seed + i for i in
-                                                             range(cfg.seeds)])
-        self.resume = prepare_run_dir(cfg)
+        self.mesh = mesh = parallel.SeedMesh(cfg.seeds, cfg.devices)
+        self.all_seeds = [cfg.seed + i for i in range(cfg.seeds)]
+        memory, expert_actions = load_memory(cfg, self.all_seeds)
+        self.resume = _prepare_run_dir_once(cfg, mesh)
         self.run_dir = Path(cfg.run_dir)
-        self.seeds = [cfg.seed + i for i in range(cfg.seeds)]
+        # This process's seeds: the host side (environments, replay, bookkeeping) holds
+        # only these; the learner's arrays are global, sharded over the mesh.
+        self.seeds = [self.all_seeds[i] for i in mesh.local_seeds]
+        self.memory = mesh.put(memory, subgoals.seed_axes(memory))
+        self.expert_actions = expert_actions
         overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
         env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
         self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM, cfg.engine_timeout)
@@ -216,36 +253,38 @@ class Run:
                            for r in self.eval_envs.rngs]
         self.obs_shape = self.train_envs.obs.shape[1:]
         self.lcfg = learner_config(cfg, int(self.train_envs.envs[0].action_space.n))
-        self.learner = Learner(self.lcfg, self.memory)
-        self.replay = Replay(cfg.seeds, cfg.replay_capacity, self.obs_shape, cfg.n_step,
+        self.learner = Learner(self.lcfg, self.memory, mesh)
+        self.replay = Replay(len(self.seeds), cfg.replay_capacity, self.obs_shape, cfg.n_step,
                              self.seeds)
         # One root key per seed, split by purpose: learner init, acting, evaluation.
-        k_init, self.act_keys, self.eval_keys = jnp.stack(
-            [jax.random.split(jax.random.key(s), 3) for s in self.seeds], axis=1)
-        self.state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
+        k_init, act_keys, eval_keys = jnp.stack(
+            [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)
+        state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
+        self.state, self.act_keys, self.eval_keys = mesh.put((state, act_keys, eval_keys))
         if self.expert_actions is not None:
-            self.expert_frames = np.asarray(self.memory.frames)
-            self.expert_pairs = np.asarray(self.memory.pairs)
+            self.expert_frames = np.asarray(memory.frames)
+            self.expert_pairs = np.asarray(memory.pairs)
             self.expert_rngs = [np.random.default_rng(np.random.SeedSequence([s, 0xE4]))
                                 for s in self.seeds]
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
         self.t = 0  # environment steps per seed
         self.updates = 0
         self._new_epoch_accumulators()
-        self.pending = np.zeros(cfg.seeds, bool)  # guidance of the last transition not yet known
+        # Seeds whose last transition's guidance reward is not yet known:
+        self.pending = np.zeros(len(self.seeds), bool)
         self.prev_phi = self.prev_g = None
         self.stop_signal: int | None = None
         # Each seed's best model so far (by mean evaluation return): the paper's tables
         # report the best model, so it is kept beside the latest one in every checkpoint.
         self.best_params = jax.tree.map(jnp.copy, self.state.params)
-        self.best_return = np.full(cfg.seeds, -np.inf)
-        self.best_epoch = np.full(cfg.seeds, -1)
+        self.best_return = np.full(len(self.seeds), -np.inf)
+        self.best_epoch = np.full(len(self.seeds), -1)
         self.timers = dict.fromkeys(TIMERS, 0.0)
 
     def _new_epoch_accumulators(self) -> None:
         self.update_metrics: list[dict[str, Any]] = []
         self.train_returns: list[list[float]] = [[] for _ in self.seeds]
-        self.guidance_sum = np.zeros(self.cfg.seeds)
+        self.guidance_sum = np.zeros(len(self.seeds))
         self.guidance_count = 0
 
     # ----------------------------------------------------------------- acting
@@ -254,19 +293,22 @@ class Run:
         cfg, envs_ = self.cfg, self.train_envs
         eps = epsilon(cfg, self.t // cfg.steps_per_epoch)
         with self.timed("act_time"):
-            actions, aux = self.learner.act(self.state.params, self.memory, envs_.obs,
-                                            self.act_keys, self.t, eps)
-            if self.learner.uses_memory and self.pending.any():
+            actions, aux = self.learner.act(self.state.params, self.memory,
+                                            self.mesh.shard(envs_.obs), self.act_keys, self.t,
+                                            eps)
+            # (Conditions on seeds are agreed across processes: every process must launch
+            # the same jitted programs in the same order. With one process `any` is free.)
+            if self.learner.uses_memory and self.mesh.any(self.pending.any()):
                 self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
-            actions = np.asarray(actions)
+            actions = self.mesh.local(actions)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
         ended = term | trunc
         if self.learner.uses_memory:
             self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
-            if ended.any():  # the final state is never acted on: encode it for r^i
-                phi_final = self.learner.encode(self.state.params, next_obs)
+            if self.mesh.any(ended.any()):  # the final state is never acted on: encode it
+                phi_final = self.learner.encode(self.state.params, self.mesh.shard(next_obs))
                 self._store_guidance(aux["phi"], phi_final, aux["g"], ended)
         for i in np.flatnonzero(ended):
             self.train_returns[i].append(float(finished[i]))
@@ -276,7 +318,7 @@ class Run:
             self.replay.start(envs_.obs, ended)
 
     def _store_guidance(self, phi_tm1, phi_t, g_tm1, which: np.ndarray) -> None:
-        r_i = np.asarray(self.learner.guidance(self.state.params, phi_tm1, phi_t, g_tm1))
+        r_i = self.mesh.local(self.learner.guidance(self.state.params, phi_tm1, phi_t, g_tm1))
         self.replay.set_guidance(r_i, which)
         self.guidance_sum += np.where(which, r_i, 0.0)
         self.guidance_count += int(which.sum())
@@ -285,7 +327,7 @@ class Run:
     def learn_step(self) -> None:
         """One update of every seed, once each seed's buffer holds a batch."""
         cfg = self.cfg
-        if self.t % cfg.update_every or self.replay.size().min() < cfg.batch_size:
+        if self.t % cfg.update_every or self.mesh.any(self.replay.size().min() < cfg.batch_size):
             return
         refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
         if refresh_due and self.learner.uses_memory:
@@ -293,14 +335,15 @@ class Run:
         batch = self._expert_batch() if self.expert_actions is not None else \
             self.replay.sample(cfg.batch_size)
         with self.timed("update_time"):
-            self.state, metrics, finite = self.learner.update(self.state, batch, self.memory)
-            finite = np.asarray(finite)  # the host waits for the update here
+            self.state, metrics, finite = self.learner.update(self.state,
+                                                              self.mesh.shard(batch),
+                                                              self.memory)
+            finite = self.mesh.gather(finite)  # the host waits for the update here
         self.updates += 1
         if not finite.all():
             self._non_finite(~finite)
-            metrics["nan_skipped"] = jnp.asarray(~finite, jnp.float32)
-        else:
-            metrics["nan_skipped"] = jnp.zeros(len(self.seeds), jnp.float32)
+        metrics = self.mesh.local(metrics)
+        metrics["nan_skipped"] = self.mesh.local(~finite).astype(np.float32)
         self.update_metrics.append(metrics)
 
     def refresh_memory(self) -> None:
@@ -318,7 +361,7 @@ class Run:
             self.timers[name] += time.perf_counter() - t0
 
     def _non_finite(self, bad: np.ndarray) -> None:
-        seeds = [self.seeds[i] for i in np.flatnonzero(bad)]
+        seeds = [self.all_seeds[i] for i in np.flatnonzero(bad)]
         where = f"update {self.updates} (environment step {self.t}) of seed(s) {seeds}"
         if self.cfg.nan_policy == "skip":
             print(f"warning: non-finite loss or parameters at {where}; update skipped",
@@ -350,11 +393,11 @@ class Run:
         for i in range(len(self.seeds)):
             envs_.reset(i, self.eval_seeds[i][0])
         step = 0
-        while (done < E).any():
-            actions, _ = self.learner.act(self.state.params, self.memory, envs_.obs,
-                                          self.eval_keys, epoch * 1_000_000 + step,
-                                          self.cfg.eval_epsilon)
-            _, _, term, trunc, finished = envs_.step(np.asarray(actions), done < E)
+        while self.mesh.any((done < E).any()):
+            actions, _ = self.learner.act(self.state.params, self.memory,
+                                          self.mesh.shard(envs_.obs), self.eval_keys,
+                                          epoch * 1_000_000 + step, self.cfg.eval_epsilon)
+            _, _, term, trunc, finished = envs_.step(self.mesh.local(actions), done < E)
             for i in np.flatnonzero(term | trunc):
                 returns[i].append(float(finished[i]))
                 done[i] += 1
@@ -370,7 +413,7 @@ class Run:
         cfg = self.cfg
         means: dict[str, np.ndarray] = {}
         if self.update_metrics:
-            stacked = jax.device_get(self.update_metrics)
+            stacked = self.update_metrics
             for name in stacked[0]:
                 means[name] = np.mean(np.stack([np.asarray(m[name]) for m in stacked]), 0)
         guidance = self.guidance_sum / max(1, self.guidance_count / len(self.seeds))
@@ -389,8 +432,8 @@ class Run:
                                          + self.eval_envs.restarts[i]))
             line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
             line.update(epoch_time=epoch_time, wall_time=wall_time,
-                        env_steps_per_s=env_steps * len(self.seeds) / epoch_time,
-                        updates_per_s=len(self.update_metrics) * len(self.seeds) / epoch_time,
+                        env_steps_per_s=env_steps * cfg.seeds / epoch_time,
+                        updates_per_s=len(self.update_metrics) * cfg.seeds / epoch_time,
                         host_time=epoch_time - sum(self.timers.values()), **self.timers)
             lines.append(line)
         return lines
@@ -404,12 +447,12 @@ class Run:
             "eval_restarts": self.eval_envs.restarts.tolist(),
             "replay_rng": self.replay.rng_states(),
             "update_metrics": [{k: np.asarray(v).tolist() for k, v in m.items()}
-                               for m in jax.device_get(self.update_metrics)],
+                               for m in self.update_metrics],
             "train_returns": self.train_returns,
             "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
             "pending": self.pending.tolist(),
-            "prev_phi": None if self.prev_phi is None else np.asarray(self.prev_phi).tolist(),
-            "prev_g": None if self.prev_g is None else np.asarray(self.prev_g).tolist(),
+            "prev_phi": None if self.prev_phi is None else self.mesh.local(self.prev_phi).tolist(),
+            "prev_g": None if self.prev_g is None else self.mesh.local(self.prev_g).tolist(),
             "expert_rng": ([r.bit_generator.state for r in self.expert_rngs]
                            if self.expert_actions is not None else None),
         }
@@ -417,16 +460,21 @@ class Run:
                  "best_params": self.best_params}
         host["best_return"] = self.best_return.tolist()
         host["best_epoch"] = self.best_epoch.tolist()
-        self.checkpointer.save(self.t, state, self.replay.state_dict(), host)
+        # One host record per process (its seeds); the replay goes in as global arrays, so
+        # orbax writes each process's seeds from that process (its multi-host path).
+        host = {"processes": self.mesh.gather_json(host)}
+        self.checkpointer.save(self.t, state, self.mesh.shard(self.replay.state_dict()), host)
 
     def restore(self) -> list[str]:
         """Loads the newest readable checkpoint; returns warnings about skipped ones."""
         target = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
                   "best_params": self.best_params}
-        out = self.checkpointer.restore(target, self.replay.state_dict())
+        out = self.checkpointer.restore(target, self.mesh.shard(self.replay.state_dict()))
         if out is None:
             return []
         _, state, replay, host, warnings = out
+        host = _host_of_process(host, self.mesh)
+        replay = self.mesh.local(replay)
         self.state, self.best_params = state["train"], state["best_params"]
         self.best_return = np.asarray(host["best_return"], float)
         self.best_epoch = np.asarray(host["best_epoch"], int)
@@ -443,17 +491,25 @@ class Run:
         self.pending = np.asarray(host["pending"], bool)
         as_f32 = lambda x: None if x is None else jnp.asarray(x, jnp.float32)  # noqa: E731
         self.prev_phi, self.prev_g = as_f32(host["prev_phi"]), as_f32(host["prev_g"])
+        if self.prev_phi is not None:
+            self.prev_phi, self.prev_g = self.mesh.shard((self.prev_phi, self.prev_g))
         if self.expert_actions is not None:
             for r, s in zip(self.expert_rngs, host["expert_rng"], strict=True):
                 r.bit_generator.state = s
         return warnings
 
+    def stop_requested(self) -> bool:
+        """A stop signal reached this process or (multi-host) any other one."""
+        if self.mesh.any(self.stop_signal is not None) and self.stop_signal is None:
+            self.stop_signal = signal.SIGTERM  # (another process was stopped)
+        return self.stop_signal is not None
+
     def track_best(self, epoch: int, eval_returns: list[list[float]]) -> None:
         """Keeps each seed's parameters of its best evaluation so far."""
         means = np.array([np.mean(r) for r in eval_returns])
         better = means > self.best_return
-        if better.any():
-            self.best_params = _select_seeds(jnp.asarray(better), self.state.params,
+        if self.mesh.any(better.any()):
+            self.best_params = _select_seeds(self.mesh.shard(better), self.state.params,
                                              self.best_params)
             self.best_return = np.where(better, means, self.best_return)
             self.best_epoch = np.where(better, epoch, self.best_epoch)
@@ -509,11 +565,12 @@ def load_trained(run_dir: str | os.PathLike) -> Trained:
     if out is None:
         raise RunError(f"{run_dir} has no checkpoint yet")
     step, item, _, host, _ = out
+    hosts = host.get("processes", [host])  # (one record per process that trained it)
     return Trained(cfg=cfg, lcfg=lcfg, params=item["train"].params,
                    best_params=item["best_params"],
                    memory=memory.replace(cache=item["cache"], mask=item["mask"]),
-                   best_epoch=np.asarray(host["best_epoch"]),
-                   best_return=np.asarray(host["best_return"]), step=step)
+                   best_epoch=np.concatenate([h["best_epoch"] for h in hosts]),
+                   best_return=np.concatenate([h["best_return"] for h in hosts]), step=step)
 
 
 # ------------------------------------------------------------------------ the loop
@@ -529,8 +586,10 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+    parallel.initialize()  # (before any JAX computation, when the environment asks for it)
     cfg = resolve(cfg)
     run = Run(cfg)
+    primary = run.mesh.primary
     try:
         warnings = run.restore() if run.resume else []
         for w in warnings:
@@ -539,19 +598,20 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
             run.train_envs.reset_all()
             run.replay.start(run.train_envs.obs)
         spe, total = cfg.steps_per_epoch, cfg.epochs * cfg.steps_per_epoch
-        log = MetricsLog(run.run_dir, resume_epoch=run.t // spe)
-        board = TensorBoard(run.run_dir, cfg.seeds, cfg.seed)
-        print(f"sgrl: {cfg.agent} on {cfg.task} ({cfg.profile}), {cfg.seeds} seed(s), preset "
-              f"{cfg.preset} -> {run.run_dir}" + (f" (resuming at step {run.t})" if run.t else ""))
+        log = MetricsLog(run.run_dir, resume_epoch=run.t // spe, write=primary)
+        board = TensorBoard(run.run_dir, cfg.seeds, cfg.seed) if primary else None
+        print(f"sgrl: {cfg.agent} on {cfg.task} ({cfg.profile}), {cfg.seeds} seed(s) on "
+              f"{run.mesh.describe()}, preset {cfg.preset} -> {run.run_dir}"
+              + (f" (resuming at step {run.t})" if run.t else ""))
         print(f"sgrl: replay {run.replay.bytes_per_seed() / 2**20:.1f} MiB per seed, expert "
-              f"memory {int(np.asarray(run.memory.mask[0]).sum())} pairs")
+              f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs")
         handlers = _catch_stop_signals(run)
         start = time.perf_counter()
         epoch_start = start
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/"
                       "{task.total} steps"), TimeRemainingColumn(), transient=False) as bar:
             task = bar.add_task(f"epoch {run.t // spe}", total=total, completed=run.t)
-            while run.t < total and run.stop_signal is None:
+            while run.t < total and not run.stop_requested():
                 epoch = run.t // spe
                 if run.t % spe == 0:
                     epoch_start = time.perf_counter()
@@ -571,8 +631,9 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                 if (epoch + 1) % cfg.checkpoint_every == 0 or run.t == total:
                     run.save()
         _restore_signals(handlers)
-        board.close()
-        print(f"sgrl: {_memory_report(cfg.seeds)}")
+        if board is not None:
+            board.close()
+        print(f"sgrl: {_memory_report(len(run.seeds))}")
         if run.stop_signal is not None:
             if run.t not in run.checkpointer.steps():  # (a stop right after an epoch's save)
                 run.save()
@@ -590,9 +651,12 @@ def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: M
     run.track_best(epoch, eval_returns)
     now = time.perf_counter()
     lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
+    lines = [line for part in run.mesh.gather_json(lines) for line in part]  # all seeds
     run._new_epoch_accumulators()
     run.timers = dict.fromkeys(TIMERS, 0.0)
     log.write(lines)
+    if board is None:  # (one process writes the run's files)
+        return lines
     board.write(lines)
     if cfg.plot:
         plot_curves(log.lines, run.run_dir / "curves.png", f"{cfg.task} ({cfg.profile})")
