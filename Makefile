@@ -1,8 +1,11 @@
-# sgrl — every target creates .venv on first use and reinstalls only when pyproject.toml changes.
+# sgrl — every target creates .venv on first use and reinstalls only when pyproject.toml
+# (or EXTRAS: dev, or dev,gpu for NVIDIA GPUs) changes.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed
+EXTRAS ?= dev
+comma  := ,
+STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 TASK   ?= basic
 SEEDS  ?= 1
@@ -22,7 +25,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 test: $(STAMP)
