@@ -104,3 +104,33 @@ def test_paper_refuses_unknown_names(capsys):
     assert "unknown task" in capsys.readouterr().err
     assert paper.main(["--agents", "ours,a3c"]) == 2
     assert "unknown agent" in capsys.readouterr().err
+
+
+def test_compare_learning_speed_over_common_epochs(tmp_path):
+    """experiments.compare on hand-written metrics: A learns by epoch 2, B never; B has
+    one epoch more than A, which is left out (only common epochs count)."""
+    from experiments import compare
+
+    curves = {"ours": {0: [-300, -100, 50, 70], 1: [-320, -50, 60, 80]},
+              "dqn": {0: [-300, -300, -290, -280, -100], 1: [-310, -300, -300, -290, -90]}}
+    for agent, seeds in curves.items():
+        run = tmp_path / "basic" / agent
+        run.mkdir(parents=True)
+        with (run / "metrics.jsonl").open("w") as f:
+            for seed, values in seeds.items():
+                for epoch, v in enumerate(values):
+                    f.write(json.dumps({"seed": seed, "epoch": epoch,
+                                        "eval_return_mean": v}) + "\n")
+    args = compare.Args(runs=str(tmp_path), task="basic", out=str(tmp_path / "out"),
+                        reps=500)
+    r = compare.compare(args)
+    assert r["epochs"] == 4
+    assert r["per_seed"]["ours"]["auc"] == [np.mean([-300, -100, 50, 70]),
+                                           np.mean([-320, -50, 60, 80])]
+    assert r["per_seed"]["ours"]["epochs_to_threshold"] == [2, 1]  # threshold ≈ −58.2
+    assert r["per_seed"]["dqn"]["epochs_to_threshold"] == [None, None]
+    lo, hi = r["auc"]["ci95"]
+    assert lo <= r["auc"]["diff"] <= hi and lo > 0
+    assert compare.main(["--runs", str(tmp_path), "--task", "basic", "--out",
+                         str(tmp_path / "out"), "--reps", "100"]) == 0
+    assert "never, never" in (tmp_path / "out" / "compare_basic.md").read_text()
