@@ -1,6 +1,11 @@
-"""Scale-out throughput: the same 2-seed run on 1 and on 2 CPU devices (the seed mesh).
+"""Scale-out: what the seed mesh costs on one device, and the same run on 1 vs 2 devices.
 
-    python -m experiments.bench scale
+    python -m experiments.bench scale          # both
+    python -m experiments.bench_scale overhead # only the first
+
+Overhead: the trainer's update (`sgrl.train.Learner`, `jit(shard_map(vmap(update)))`
+on a 1-device mesh) against a plain `jit(vmap(update))`, 2 seeds of `ours`, batch 64,
+a 2,000-pair memory, timed alternately (medians of 6 after a warm-up call).
 
 Each configuration is a real training run (`cpu` preset on basic, `ours`, 2 seeds,
 3 epochs of 60 steps, 2 evaluation episodes) in its own process with
@@ -39,7 +44,57 @@ def one(devices: int, workdir: Path) -> dict:
                                  "update_time", "refresh_time")}
 
 
-def main() -> None:
+def overhead(S: int = 2, reps: int = 6) -> None:
+    import time
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sgrl import learner as L
+    from sgrl import parallel, subgoals
+    from sgrl.train import Learner, _finite_or_unchanged
+
+    cfg = L.LearnerConfig(agent="ours", num_actions=4)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (2000, 80, 80, 1), dtype=np.uint8)
+    pairs = np.stack([np.arange(1999), np.arange(1, 2000)], 1)
+    memory = subgoals.broadcast_seeds(subgoals.make_memory(frames, pairs), S)
+    axes = subgoals.seed_axes(memory)
+    mesh = parallel.SeedMesh(S, 1)
+    memories = {"mesh": mesh.put(memory, axes), "plain": memory}
+    fns = {"mesh": Learner(cfg, memories["mesh"], mesh).update,
+           "plain": jax.jit(jax.vmap(_finite_or_unchanged(L.make_update(cfg)),
+                                     in_axes=(0, 0, axes)),
+                            donate_argnums=0, compiler_options=L.compiler_options("update"))}
+    init = lambda: jax.vmap(lambda k: L.init(k, cfg))(  # noqa: E731
+        jax.vmap(jax.random.key)(jnp.arange(S)))
+    states = {"mesh": mesh.put(init()), "plain": init()}
+    obs = lambda: rng.integers(0, 255, (S, 64, 80, 80, 1), dtype=np.uint8)  # noqa: E731
+    z = np.zeros((S, 64, 5), np.float32)
+    batch = L.Batch(obs(), rng.integers(0, 4, (S, 64)).astype(np.int32), obs(), z, z, z, z,
+                    obs())
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(reps + 1):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            states[k], _, finite = f(states[k], batch, memories[k])
+            jax.block_until_ready(finite)
+            if r:  # (the first call compiles)
+                times[k].append(time.perf_counter() - t0)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    print(f"update of {S} seeds, batch 64: seed mesh (1 device) {med['mesh']:.3f} s, plain "
+          f"jit(vmap) {med['plain']:.3f} s, ratio {med['mesh'] / med['plain']:.2f}")
+
+
+def main(parts: tuple[str, ...] = ("overhead", "devices")) -> None:
+    if "overhead" in parts:
+        overhead()
+    if "devices" in parts:
+        devices()
+
+
+def devices() -> None:
     if not EXPERT.exists():
         sys.exit(f"{EXPERT} is missing: run `make expert TASK=basic` first")
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,4 +109,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(tuple(sys.argv[1:]) or ("overhead", "devices"))
