@@ -5,7 +5,7 @@
 
 Overhead: the trainer's update (`sgrl.train.Learner`, `jit(shard_map(vmap(update)))`
 on a 1-device mesh) against a plain `jit(vmap(update))`, 2 seeds of `ours`, batch 64,
-a 2,000-pair memory, timed alternately (medians of 6 after a warm-up call).
+a 10,000-pair memory, timed alternately (`bench_learner.interleaved`, medians of 6).
 
 Each configuration is a real training run (`cpu` preset on basic, `ours`, 2 seeds,
 3 epochs of 60 steps, 2 evaluation episodes) in its own process with
@@ -44,22 +44,19 @@ def one(devices: int, workdir: Path) -> dict:
                                  "update_time", "refresh_time")}
 
 
-def overhead(S: int = 2, reps: int = 6) -> None:
-    import time
-
+def overhead(S: int = 2) -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    from experiments.bench_learner import interleaved, make_batch, make_memory
     from sgrl import learner as L
     from sgrl import parallel, subgoals
     from sgrl.train import Learner, _finite_or_unchanged
 
     cfg = L.LearnerConfig(agent="ours", num_actions=4)
     rng = np.random.default_rng(0)
-    frames = rng.integers(0, 255, (2000, 80, 80, 1), dtype=np.uint8)
-    pairs = np.stack([np.arange(1999), np.arange(1, 2000)], 1)
-    memory = subgoals.broadcast_seeds(subgoals.make_memory(frames, pairs), S)
+    memory = subgoals.broadcast_seeds(make_memory(rng, cfg), S)
     axes = subgoals.seed_axes(memory)
     mesh = parallel.SeedMesh(S, 1)
     memories = {"mesh": mesh.put(memory, axes), "plain": memory}
@@ -67,22 +64,17 @@ def overhead(S: int = 2, reps: int = 6) -> None:
            "plain": jax.jit(jax.vmap(_finite_or_unchanged(L.make_update(cfg)),
                                      in_axes=(0, 0, axes)),
                             donate_argnums=0, compiler_options=L.compiler_options("update"))}
-    init = lambda: jax.vmap(lambda k: L.init(k, cfg))(  # noqa: E731
-        jax.vmap(jax.random.key)(jnp.arange(S)))
-    states = {"mesh": mesh.put(init()), "plain": init()}
-    obs = lambda: rng.integers(0, 255, (S, 64, 80, 80, 1), dtype=np.uint8)  # noqa: E731
-    z = np.zeros((S, 64, 5), np.float32)
-    batch = L.Batch(obs(), rng.integers(0, 4, (S, 64)).astype(np.int32), obs(), z, z, z, z,
-                    obs())
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for r in range(reps + 1):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            states[k], _, finite = f(states[k], batch, memories[k])
-            jax.block_until_ready(finite)
-            if r:  # (the first call compiles)
-                times[k].append(time.perf_counter() - t0)
-    med = {k: float(np.median(v)) for k, v in times.items()}
+    init = jax.vmap(lambda k: L.init(k, cfg))(jax.vmap(jax.random.key)(jnp.arange(S)))
+    states = {"mesh": mesh.put(init), "plain": jax.tree.map(jnp.copy, init)}
+    batch = make_batch(rng, (S,))
+
+    def step(name):
+        def run():
+            states[name], _, finite = fns[name](states[name], batch, memories[name])
+            return finite
+        return run
+
+    med = interleaved({name: step(name) for name in fns}, reps=6)
     print(f"update of {S} seeds, batch 64: seed mesh (1 device) {med['mesh']:.3f} s, plain "
           f"jit(vmap) {med['plain']:.3f} s, ratio {med['mesh'] / med['plain']:.2f}")
 

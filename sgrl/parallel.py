@@ -49,10 +49,8 @@ def initialize() -> None:
         return
     num = os.environ.get("JAX_NUM_PROCESSES")
     pid = os.environ.get("JAX_PROCESS_ID")
-    if jax.config.jax_platforms in (None, "", "cpu") or "cpu" in str(jax.config.jax_platforms):
-        # CPU devices of different processes talk through gloo (only needed off GPU/TPU,
-        # where it is ignored).
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # CPU devices of different processes talk through gloo (GPUs and TPUs ignore it).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(num_processes=None if num is None else int(num),
                                process_id=None if pid is None else int(pid))
     _initialized = True

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from sgrl import parallel
+from sgrl.config import ConfigError
 from sgrl.logs import deterministic_fields, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,7 +99,8 @@ def test_device_choice_and_refusals():
     assert parallel.choose_devices(3) == 1  # one device here
     with pytest.raises(parallel.MeshError, match="--devices 2 exceeds the 1 device"):
         parallel.choose_devices(4, 2)
-    assert issubclass(parallel.MeshError, ValueError)
+    # A ConfigError, so the CLI exits with status 2 (checked end to end below).
+    assert issubclass(parallel.MeshError, ConfigError)
 
 
 @pytest.mark.slow
