@@ -1,10 +1,14 @@
-"""S ViZDoom environments, one per seed, stepped in lockstep by one jitted, vmapped `act`.
+"""ViZDoom environments, k per seed, stepped in lockstep by one jitted, vmapped `act`.
 
-The host loops over environments only; acting for all seeds is one call. Each
-environment draws its episode seeds from its own `np.random.SeedSequence`, so seed
-i's episodes do not depend on how many seeds run beside it. The episode in
-progress is described by (episode seed, actions so far): ViZDoom is
-deterministic given both, so `restore` rebuilds it exactly after a restart.
+Acting for all seeds is one call; the host steps the environments in parallel
+threads. Each engine is its own process and ViZDoom releases the GIL while it
+runs a tic, so threads give the parallelism of gymnasium's AsyncVectorEnv
+without a second process per engine (measured: README, "Scale-out"). Each
+environment draws its episode seeds from its own `np.random.SeedSequence` — seed
+s, purpose p, stream j: `[s, p]` for j = 0, `[s, p, j]` after — so seed s's first
+stream does not depend on how many seeds or streams run beside it. The episode in
+progress is described by (episode seed, actions so far): ViZDoom is deterministic
+given both, so `restore` rebuilds it exactly after a restart.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -32,67 +37,97 @@ class Watchdog:
     """Kills an engine that does not answer within `timeout` seconds.
 
     A hung ViZDoom process blocks `make_action` forever; killing it turns the hang into
-    the engine error that `EnvGroup` already recovers from. One daemon thread per group
-    polls a deadline, so arming costs two attribute writes per call.
+    the engine error that `EnvGroup` already recovers from. Each environment row arms
+    its own deadline (rows step in parallel threads); one daemon thread per group polls
+    them, so arming costs a dictionary write per call.
     """
 
     def __init__(self, timeout: float):
         self.timeout = timeout
-        self.deadline: float | None = None
-        self.env = None
+        self.armed: dict[int, tuple[Any, float]] = {}  # row -> (env, deadline)
         self.fired = 0
         threading.Thread(target=self._watch, daemon=True).start()
 
-    def arm(self, env) -> None:
-        self.env, self.deadline = env, time.monotonic() + self.timeout
+    def arm(self, i: int, env) -> None:
+        self.armed[i] = (env, time.monotonic() + self.timeout)
 
-    def disarm(self) -> None:
-        self.deadline = None
+    def disarm(self, i: int) -> None:
+        self.armed.pop(i, None)
 
     def _watch(self) -> None:
         while True:
             time.sleep(min(1.0, self.timeout / 4))
-            deadline, env = self.deadline, self.env
-            if deadline is None or time.monotonic() < deadline:
-                continue
-            pid = env.engine_pid() if hasattr(env, "engine_pid") else None
-            if pid is not None:
-                log.warning("ViZDoom engine (pid %d) did not answer for %.0f s; killing it",
-                            pid, self.timeout)
-                self.fired += 1
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            self.deadline = None
+            now = time.monotonic()
+            for i, entry in list(self.armed.items()):
+                env, deadline = entry
+                if now < deadline:
+                    continue
+                pid = env.engine_pid() if hasattr(env, "engine_pid") else None
+                if pid is not None:
+                    log.warning("ViZDoom engine (pid %d) did not answer for %.0f s; killing it",
+                                pid, self.timeout)
+                    self.fired += 1
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+                if self.armed.get(i) is entry:  # (not re-armed meanwhile)
+                    self.armed.pop(i, None)
 
 
 class EnvGroup:
-    """One environment per seed with episode bookkeeping.
+    """`streams` environments per seed with episode bookkeeping; row i = seed i // streams.
 
     Args:
       env_fn: builds one environment (a `sgrl.envs.DoomEnv`).
       seeds: the run seed of each environment; `purpose` separates train from eval streams.
       engine_timeout: seconds an engine may take to answer one call before it is killed
         and restarted (a hang); None disables the watchdog.
+      streams: environments per seed (rows `s * streams + j`).
+      workers: threads that step the rows (default: one per row; 1 steps them in turn,
+        with the same results).
     """
 
     def __init__(self, env_fn: EnvFn, seeds: list[int], purpose: int,
-                 engine_timeout: float | None = 60.0):
+                 engine_timeout: float | None = 60.0, streams: int = 1,
+                 workers: int | None = None):
         self.env_fn = env_fn
+        self.streams = streams
         self.watchdog = Watchdog(engine_timeout) if engine_timeout else None
-        self.envs = [env_fn() for _ in seeds]
-        self.seed_seqs = [np.random.SeedSequence([int(s), purpose]) for s in seeds]
+        self.seed_seqs = [np.random.SeedSequence([int(s), purpose] + ([j] if j else []))
+                          for s in seeds for j in range(streams)]
+        R = len(self.seed_seqs)
+        workers = R if workers is None else workers
+        self.pool = ThreadPoolExecutor(workers, "sgrl-env") if workers > 1 else None
+        self.envs = [env_fn() for _ in range(R)]  # (in turn: engine start-up is not hot)
         self.rngs = [np.random.default_rng(ss) for ss in self.seed_seqs]
-        S = len(seeds)
-        self.obs = np.zeros((S, *self.envs[0].observation_space.shape), np.uint8)
-        self.episode_seed = np.zeros(S, np.int64)
-        self.actions: list[list[int]] = [[] for _ in range(S)]
-        self.returns = np.zeros(S, np.float64)
-        self.restarts = np.zeros(S, np.int64)
+        self.obs = np.zeros((R, *self.envs[0].observation_space.shape), np.uint8)
+        self.episode_seed = np.zeros(R, np.int64)
+        self.actions: list[list[int]] = [[] for _ in range(R)]
+        self.returns = np.zeros(R, np.float64)
+        self.restarts = np.zeros(R, np.int64)
 
     def __len__(self) -> int:
         return len(self.envs)
+
+    def _map(self, fn: Callable[[int], Any], rows) -> list[Any]:
+        """fn(i) for every row in `rows`, in the pool's threads; results in order.
+
+        Each row is touched by one call at a time and the calls share no state but
+        per-row entries, so the outcome does not depend on the threads' order.
+        """
+        rows = list(rows)
+        if self.pool is None or len(rows) < 2:
+            return [fn(i) for i in rows]
+        return list(self.pool.map(fn, rows))
+
+    def per_seed(self, x: np.ndarray) -> np.ndarray:
+        """Sums a per-row array over each seed's streams: [S * k] -> [S]."""
+        return np.asarray(x).reshape(-1, self.streams).sum(axis=1)
+
+    def reset_rows(self, rows) -> None:
+        """Starts the next episode of each row in `rows`, in parallel."""
+        self._map(self.reset, rows)
 
     def reset(self, i: int, episode_seed: int | None = None) -> None:
         """Starts environment i's next episode (from its seed stream unless given)."""
@@ -115,7 +150,7 @@ class EnvGroup:
         for attempt in range(MAX_RESTARTS + 1):
             try:
                 if self.watchdog is not None:
-                    self.watchdog.arm(self.envs[i])
+                    self.watchdog.arm(i, self.envs[i])
                 if attempt:
                     self._rebuild(i)
                 return call()
@@ -131,7 +166,7 @@ class EnvGroup:
                             type(e).__name__, e, self.episode_seed[i], len(self.actions[i]))
             finally:
                 if self.watchdog is not None:
-                    self.watchdog.disarm()
+                    self.watchdog.disarm(i)
         raise AssertionError("unreachable")
 
     def _rebuild(self, i: int) -> None:
@@ -144,34 +179,36 @@ class EnvGroup:
         self._replay(i, int(self.episode_seed[i]), self.actions[i])
 
     def reset_all(self) -> None:
-        for i in range(len(self)):
-            self.reset(i)
+        self.reset_rows(range(len(self)))
 
     def step(self, actions: np.ndarray, active: np.ndarray | None = None):
-        """Steps every active environment once.
+        """Steps every active environment once, in parallel.
 
         Args:
-          actions: i32[S]; active: bool[S] or None (all).
+          actions: i32[R]; active: bool[R] or None (all).
 
         Returns:
-          (next_obs u8[S,...], reward f32[S], terminated bool[S], truncated bool[S],
-          episode_return f64[S] — the finished episode's return where it ended, else 0).
+          (next_obs u8[R,...], reward f32[R], terminated bool[R], truncated bool[R],
+          episode_return f64[R] — the finished episode's return where it ended, else 0).
           Inactive environments report zeros and do not move.
         """
-        S = len(self)
-        active = np.ones(S, bool) if active is None else active
+        R = len(self)
+        active = np.ones(R, bool) if active is None else active
         next_obs = self.obs.copy()
-        reward = np.zeros(S, np.float32)
-        term, trunc = np.zeros(S, bool), np.zeros(S, bool)
-        finished = np.zeros(S, np.float64)
-        for i in np.flatnonzero(active):
+        reward = np.zeros(R, np.float32)
+        term, trunc = np.zeros(R, bool), np.zeros(R, bool)
+        finished = np.zeros(R, np.float64)
+
+        def step_row(i: int) -> None:
             a = int(actions[i])
             next_obs[i], r, term[i], trunc[i], _ = self._guarded(
-                i, lambda i=i, a=a: self.envs[i].step(a))
+                i, lambda: self.envs[i].step(a))
             reward[i] = r
             self.actions[i].append(a)
             self.returns[i] += r
             finished[i] = self.returns[i]
+
+        self._map(step_row, np.flatnonzero(active))
         self.obs = next_obs.copy()
         return next_obs, reward, term, trunc, np.where(term | trunc, finished, 0.0)
 
@@ -187,10 +224,17 @@ class EnvGroup:
 
     def restore(self, state: dict[str, Any]) -> None:
         """Puts every environment back where `host_state` saw it, by replaying its actions."""
-        for i, (rng_state, seed, actions) in enumerate(
-                zip(state["rng"], state["episode_seed"], state["actions"], strict=True)):
+        rows = list(zip(state["rng"], state["episode_seed"], state["actions"], strict=True))
+        if len(rows) != len(self):
+            raise ValueError(f"the checkpoint holds {len(rows)} environments, this group "
+                             f"{len(self)}")
+
+        def restore_row(i: int) -> None:
+            rng_state, seed, actions = rows[i]
             self.rngs[i].bit_generator.state = rng_state
             self.replay_episode(i, int(seed), actions)
+
+        self._map(restore_row, range(len(self)))
         self.restarts[:] = state["restarts"]
 
     def replay_episode(self, i: int, seed: int, actions: list[int]) -> None:
@@ -216,3 +260,5 @@ class EnvGroup:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)

@@ -49,9 +49,13 @@ class Config:
     epochs: int = 700
     """Epochs to train."""
     steps_per_epoch: int = 200
-    """Environment steps per epoch (per seed)."""
+    """Environment steps per epoch (per seed, all its environments together)."""
     update_every: int = 1
     """Environment steps per update (1: one update per step, the paper's protocol)."""
+    envs_per_seed: int = 1
+    """ViZDoom environments per seed, stepped in parallel (README, "Scale-out"). Each is
+    a replay stream of replay_capacity / k slots; steps_per_epoch and update_every count
+    the steps of all k, so k changes how experience is gathered, not how much."""
     batch_size: int = 64
     """Transitions per update and seed."""
     lr: float | None = None
@@ -177,6 +181,14 @@ def _check(cfg: Config) -> None:
         (cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1"),
         (0 <= cfg.eval_epsilon <= 1, "eval_epsilon", "must lie in [0, 1]"),
         (cfg.devices >= 0, "devices", "must be >= 0 (0: automatic)"),
+        (cfg.envs_per_seed >= 1, "envs_per_seed", "must be >= 1"),
+        (cfg.envs_per_seed < 1 or cfg.steps_per_epoch % cfg.envs_per_seed == 0,
+         "steps_per_epoch", f"must be a multiple of --envs-per-seed {cfg.envs_per_seed}"),
+        (cfg.envs_per_seed < 1 or cfg.replay_capacity is None
+         or (cfg.replay_capacity % cfg.envs_per_seed == 0
+             and cfg.replay_capacity // cfg.envs_per_seed > cfg.n_step + 1),
+         "replay_capacity", f"must be a multiple of --envs-per-seed {cfg.envs_per_seed} "
+         f"with more than n_step + 1 = {cfg.n_step + 1} slots per environment"),
         (cfg.memory_refresh is not None and cfg.memory_refresh >= 0, "memory_refresh",
          "must be >= 0 (0: once per epoch)"),
         (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),

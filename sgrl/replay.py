@@ -10,6 +10,12 @@ dummy step is never stored because the actor resets explicitly.
 The slot at the write head is the newest frame and is never valid, so an
 n-step window that reaches it stops there and bootstraps from that frame (a
 shorter, still correct, return); windows never run into older data.
+
+Several environments per seed (`streams = k`, `Config.envs_per_seed`) each write
+their own ring of `capacity / k` slots: rows `s * k + j`, so the arrays are
+`[S * k, capacity / k, ...]` and a seed still holds `capacity` transitions. Windows
+never cross rows, and a seed's batch is drawn uniformly over all its rows' valid
+slots — with k = 1 the very draws of a one-stream buffer.
 """
 
 from __future__ import annotations
@@ -24,37 +30,47 @@ _TRANSITION_FIELDS = ("action", "reward", "guidance", "terminated", "truncated")
 
 
 class Replay:
-    """A ring buffer per seed. All methods take or return arrays with a leading `[S]`.
+    """A ring buffer per stream (one stream per seed unless `streams` > 1).
+
+    Writing methods take arrays with a leading `[S * streams]` (one row per stream,
+    `s * streams + j`); `size` and `sample` answer per seed, `[S]`.
 
     Args:
       num_seeds: S.
-      capacity: slots per seed (frames, and so transitions, since each frame is stored once).
+      capacity: slots per seed (frames, and so transitions, since each frame is stored
+        once), split evenly over its streams.
       obs_shape: shape of one observation, e.g. (80, 80, 1).
       n_step: length of the sampled return windows.
       seeds: one integer per seed; sampling uses `np.random.default_rng` per seed, so the
         batches of seed i do not depend on how many other seeds run beside it.
+      streams: environments per seed, each with its own ring of `capacity / streams` slots.
     """
 
     def __init__(self, num_seeds: int, capacity: int, obs_shape: tuple[int, ...],
-                 n_step: int, seeds: list[int]):
-        if capacity <= n_step + 1:
-            raise ValueError(f"replay capacity {capacity} must exceed n_step + 1 = {n_step + 1}")
+                 n_step: int, seeds: list[int], streams: int = 1):
+        if streams < 1 or capacity % streams:
+            raise ValueError(f"replay capacity {capacity} must split evenly over {streams} "
+                             "stream(s) per seed")
+        if capacity // streams <= n_step + 1:
+            raise ValueError(f"replay capacity {capacity} per seed ({capacity // streams} per "
+                             f"stream) must exceed n_step + 1 = {n_step + 1} per stream")
         if len(seeds) != num_seeds:
             raise ValueError(f"need one sampling seed per seed: got {len(seeds)} for {num_seeds}")
-        S, C = num_seeds, capacity
-        self.num_seeds, self.capacity, self.n_step = S, C, n_step
-        self.frames = np.zeros((S, C, *obs_shape), np.uint8)
-        self.action = np.zeros((S, C), np.int32)
-        self.reward = np.zeros((S, C), np.float32)
-        self.guidance = np.zeros((S, C), np.float32)
-        self.terminated = np.zeros((S, C), bool)
-        self.truncated = np.zeros((S, C), bool)
-        self.valid = np.zeros((S, C), bool)
-        self.head = np.zeros(S, np.int64)  # slot of each seed's newest frame
-        self.started = np.zeros(S, bool)
+        S, R, C = num_seeds, num_seeds * streams, capacity // streams
+        self.num_seeds, self.streams, self.num_rows = S, streams, R
+        self.capacity, self.n_step = C, n_step  # (capacity: slots per row)
+        self.frames = np.zeros((R, C, *obs_shape), np.uint8)
+        self.action = np.zeros((R, C), np.int32)
+        self.reward = np.zeros((R, C), np.float32)
+        self.guidance = np.zeros((R, C), np.float32)
+        self.terminated = np.zeros((R, C), bool)
+        self.truncated = np.zeros((R, C), bool)
+        self.valid = np.zeros((R, C), bool)
+        self.head = np.zeros(R, np.int64)  # slot of each row's newest frame
+        self.started = np.zeros(R, bool)
         self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), 0x5E1A7]))
                      for s in seeds]
-        self._seed_index = np.arange(S)
+        self._rows = np.arange(R)
 
     # ------------------------------------------------------------------ writing
     def bytes_per_seed(self) -> int:
@@ -64,30 +80,30 @@ class Replay:
         return sum(a.nbytes for a in arrays) // self.num_seeds
 
     def start(self, obs: np.ndarray, which: np.ndarray | None = None) -> None:
-        """Stores the first frame of a new episode for the seeds in `which` (default: all).
+        """Stores the first frame of a new episode for the rows in `which` (default: all).
 
         Args:
-          obs: u8[S, *obs_shape]; only the rows in `which` are read.
-          which: bool[S] or None.
+          obs: u8[R, *obs_shape]; only the rows in `which` are read.
+          which: bool[R] or None.
         """
-        which = np.ones(self.num_seeds, bool) if which is None else np.asarray(which, bool)
-        s = self._seed_index[which]
-        # A seed that already holds frames moves to a fresh slot; the frame it leaves
+        which = np.ones(self.num_rows, bool) if which is None else np.asarray(which, bool)
+        s = self._rows[which]
+        # A row that already holds frames moves to a fresh slot; the frame it leaves
         # (the previous episode's last state) keeps valid=False.
         self.head[s] = np.where(self.started[s], (self.head[s] + 1) % self.capacity, self.head[s])
         self._write_frame(s, obs[s])
         self.started[s] = True
 
     def add(self, action, reward, guidance, terminated, truncated, next_obs) -> None:
-        """Appends one transition per seed, leaving each seed's current frame.
+        """Appends one transition per row, leaving each row's current frame.
 
         Args:
-          action: i32[S]; reward, guidance: f32[S]; terminated, truncated: bool[S];
-          next_obs: u8[S, *obs_shape], the state the transition arrives in.
+          action: i32[R]; reward, guidance: f32[R]; terminated, truncated: bool[R];
+          next_obs: u8[R, *obs_shape], the state the transition arrives in.
         """
         if not self.started.all():
             raise RuntimeError("Replay.add before Replay.start: store each episode's first frame")
-        s, h = self._seed_index, self.head
+        s, h = self._rows, self.head
         for name, value in zip(_TRANSITION_FIELDS,
                                (action, reward, guidance, terminated, truncated), strict=True):
             getattr(self, name)[s, h] = value
@@ -101,7 +117,7 @@ class Replay:
         The actor knows r^i of a transition only once it has encoded the state the
         transition arrived in, which happens after `add`.
         """
-        s = self._seed_index[np.asarray(which, bool)]
+        s = self._rows[np.asarray(which, bool)]
         self.guidance[s, (self.head[s] - back) % self.capacity] = guidance[s]
 
     def _write_frame(self, s: np.ndarray, obs: np.ndarray) -> None:
@@ -111,11 +127,11 @@ class Replay:
 
     # ----------------------------------------------------------------- sampling
     def size(self) -> np.ndarray:
-        """i64[S]: the number of sampleable transitions per seed."""
-        return self.valid.sum(axis=1)
+        """i64[S]: the number of sampleable transitions per seed (all its streams)."""
+        return self.valid.reshape(self.num_seeds, -1).sum(axis=1)
 
     def sample(self, batch_size: int) -> Batch:
-        """Draws `batch_size` n-step windows per seed, uniformly over valid slots.
+        """Draws `batch_size` n-step windows per seed, uniformly over its valid slots.
 
         Returns:
           A `Batch` of NumPy arrays with leading `[S, B]`.
@@ -123,14 +139,20 @@ class Replay:
         sizes = self.size()
         if (sizes < 1).any():
             raise ValueError(f"cannot sample: transitions per seed {sizes.tolist()}")
-        idx = np.stack([rng.choice(np.flatnonzero(v), batch_size)
-                        for rng, v in zip(self.rngs, self.valid, strict=True)])  # [S, B]
-        return self.gather(idx)
+        k, C = self.streams, self.capacity
+        valid = self.valid.reshape(self.num_seeds, k * C)  # a seed's streams, end to end
+        flat = np.stack([rng.choice(np.flatnonzero(v), batch_size)
+                         for rng, v in zip(self.rngs, valid, strict=True)])  # [S, B]
+        rows = np.arange(self.num_seeds)[:, None] * k + flat // C
+        return self.gather(flat % C, rows)
 
-    def gather(self, idx: np.ndarray) -> Batch:
-        """Builds the n-step windows that start at slots `idx` i64[S, B]."""
+    def gather(self, idx: np.ndarray, rows: np.ndarray | None = None) -> Batch:
+        """Builds the n-step windows that start at slots `idx` i64[S, B] of `rows` i64[S, B]
+        (default: row s for seed s, the one-stream layout)."""
         n, C = self.n_step, self.capacity
-        s = self._seed_index[:, None, None]
+        if rows is None:
+            rows = np.broadcast_to(np.arange(idx.shape[0])[:, None], idx.shape)
+        s = rows[..., None]
         window = (idx[..., None] + np.arange(n)) % C  # [S, B, n]
         term = self.terminated[s, window]
         trunc = self.truncated[s, window]
@@ -145,7 +167,7 @@ class Replay:
         # mark it as a truncation so the loss discounts by the steps actually taken.
         at_last = np.arange(n) == last[..., None]
         cut = at_last & ~ended & (last < n - 1)[..., None]
-        s2 = self._seed_index[:, None]
+        s2 = rows
         f32 = np.float32
         return Batch(
             obs=self.frames[s2, idx],

@@ -206,26 +206,34 @@ def train_student(seeds: list[int], lcfg: L.LearnerConfig, teacher_params, state
 
 
 # --------------------------------------------------------------------------- I/O
-def last_states(replay: dict[str, np.ndarray], num_states: int) -> np.ndarray:
+def last_states(replay: dict[str, np.ndarray], num_states: int,
+                streams: int = 1) -> np.ndarray:
     """The newest `num_states` acted-on states of each seed, oldest first.
 
     Args:
-      replay: `Replay.state_dict()` arrays ("frames" u8[S,C,h,w,1], "valid" bool[S,C],
-        "head" i64[S]).
+      replay: `Replay.state_dict()` arrays ("frames" u8[R,C,h,w,1], "valid" bool[R,C],
+        "head" i64[R], R = S × streams).
       num_states: M; fewer are returned if some seed holds fewer (the minimum over
         seeds, so that the result stays one [S, M'] array).
+      streams: environments per seed (`Config.envs_per_seed`). They stepped in lockstep,
+        so a seed's states are taken newest first across its streams in turn.
 
     Returns:
       u8[S, M', h, w, 1].
     """
     frames, valid, head = (np.asarray(replay[k]) for k in ("frames", "valid", "head"))
-    C = valid.shape[1]
-    order = (head[:, None] - 1 - np.arange(C)[None]) % C  # [S, C], newest first
-    picked = [o[valid[s, o]] for s, o in enumerate(order)]
+    R, C = valid.shape
+    order = (head[:, None] - 1 - np.arange(C)[None]) % C  # [R, C], newest first
+    newest = [o[valid[r, o]] for r, o in enumerate(order)]  # per row: valid slots
+    picked = []  # per seed: (row, slot) newest first, its streams interleaved
+    for s in range(R // streams):
+        rows = range(s * streams, (s + 1) * streams)
+        ranked = sorted((rank, r, slot) for r in rows for rank, slot in enumerate(newest[r]))
+        picked.append([(r, slot) for _, r, slot in ranked])
     m = min(num_states, *(len(p) for p in picked))
     if m == 0:
         raise ValueError("the checkpoint's replay holds no transitions to self-teach on")
-    return np.stack([frames[s, p[:m][::-1]] for s, p in enumerate(picked)])
+    return np.stack([frames[tuple(np.array(p[:m][::-1]).T)] for p in picked])
 
 
 def load_replay(run_dir: str | Path, trained) -> dict[str, np.ndarray]:
@@ -238,7 +246,7 @@ def load_replay(run_dir: str | Path, trained) -> dict[str, np.ndarray]:
     cfg = trained.cfg
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     abstract = Replay(cfg.seeds, cfg.replay_capacity, (80, 80, 1), cfg.n_step,
-                      seeds).state_dict()
+                      seeds, cfg.envs_per_seed).state_dict()
     ckpt = Checkpointer(run_dir, cfg.keep_checkpoints)
     try:
         out = ckpt.manager.restore(trained.step, args=ocp.args.Composite(
@@ -269,7 +277,8 @@ def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),
         return cached
     start = time.perf_counter()
     seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
-    states = last_states(load_replay(run_dir, trained), scfg.states)
+    states = last_states(load_replay(run_dir, trained), scfg.states,
+                         trained.cfg.envs_per_seed)
     teacher = trained.best_params if scfg.teacher == "best" else trained.params
     labels = label_seeds(trained.lcfg, teacher, trained.memory, states)
     log = (lambda n, loss: print(f"  self-teaching {n}/{scfg.steps}: loss "  # noqa: E731

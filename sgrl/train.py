@@ -154,7 +154,8 @@ class Learner:
     """The jitted, seed-vmapped learner functions of one run, shard-parallel over `mesh`.
 
     Each is `jit(shard_map(vmap(f)))`: every device runs the vmap over its own block of
-    seeds; the pure functions of `sgrl.learner` are used unchanged.
+    seeds; the pure functions of `sgrl.learner` are used unchanged. `act`, `encode` and
+    `guidance` take a second axis, the k environments of each seed: `[S, k, ...]`.
     """
 
     def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory,
@@ -167,16 +168,22 @@ class Learner:
         act = L.make_act(lcfg)
 
         def act_all(params, memory, obs, base_keys, counter, epsilon):
-            keys = jax.vmap(jax.random.fold_in, (0, None))(base_keys, counter)
-            return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys,
-                                                                  epsilon)
+            # obs [S, k, ...]: k environments per seed. Stream j acts with the key of
+            # environment step `counter + j`, so one stream (k = 1) keys as it always did.
+            k = obs.shape[1]
+            keys = jax.vmap(lambda key: jax.vmap(lambda j: jax.random.fold_in(
+                key, counter + j))(jnp.arange(k)))(base_keys)  # [S, k]
+            act_streams = jax.vmap(act, in_axes=(None, None, 0, 0, None))
+            return jax.vmap(act_streams, in_axes=(0, axes, 0, 0, None))(params, memory, obs,
+                                                                          keys, epsilon)
 
         self.act = jax.jit(mesh.shard_map(act_all, (0, axes, 0, 0, None, None), 0),
                            compiler_options=L.compiler_options("act"))
         enc = L.encoder(lcfg, lcfg.act_impl)
-        encode = jax.vmap(lambda p, o: enc.apply(p["encoder"], o[None])[0])
+        encode = jax.vmap(lambda p, o: enc.apply(p["encoder"], o))  # o: [k, ...] per seed
         self.encode = jax.jit(mesh.shard_map(encode, 0, 0))
-        self.guidance = jax.jit(mesh.shard_map(jax.vmap(L.guidance_reward), 0, 0))
+        guidance = jax.vmap(jax.vmap(L.guidance_reward, in_axes=(None, 0, 0, 0)))  # [S, k]
+        self.guidance = jax.jit(mesh.shard_map(guidance, 0, 0))
         refresh = L.make_refresh(lcfg)
 
         def refresh_seeds(params, memory):
@@ -246,7 +253,10 @@ class Run:
         self.expert_actions = expert_actions
         overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
         env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
-        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM, cfg.engine_timeout)
+        self.k = k = cfg.envs_per_seed
+        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM, cfg.engine_timeout, k)
+        # Evaluation plays on one environment per seed whatever k is: its episodes and
+        # keys, and so the curves, do not depend on how training gathered experience.
         self.eval_envs = EnvGroup(env_fn, self.seeds, EVAL_STREAM, cfg.engine_timeout)
         # The same evaluation episodes at every epoch: curves measure the agent, not the draw.
         self.eval_seeds = [[int(r.integers(2**31 - 1)) for _ in range(cfg.eval_episodes)]
@@ -255,7 +265,7 @@ class Run:
         self.lcfg = learner_config(cfg, int(self.train_envs.envs[0].action_space.n))
         self.learner = Learner(self.lcfg, self.memory, mesh)
         self.replay = Replay(len(self.seeds), cfg.replay_capacity, self.obs_shape, cfg.n_step,
-                             self.seeds)
+                             self.seeds, k)
         # One root key per seed, split by purpose: learner init, acting, evaluation.
         k_init, act_keys, eval_keys = jnp.stack(
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)
@@ -267,11 +277,11 @@ class Run:
             self.expert_rngs = [np.random.default_rng(np.random.SeedSequence([s, 0xE4]))
                                 for s in self.seeds]
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
-        self.t = 0  # environment steps per seed
+        self.t = 0  # environment steps per seed (of all its k environments)
         self.updates = 0
         self._new_epoch_accumulators()
-        # Seeds whose last transition's guidance reward is not yet known:
-        self.pending = np.zeros(len(self.seeds), bool)
+        # Environments whose last transition's guidance reward is not yet known:
+        self.pending = np.zeros(len(self.train_envs), bool)
         self.prev_phi = self.prev_g = None
         self.stop_signal: int | None = None
         # Each seed's best model so far (by mean evaluation return): the paper's tables
@@ -288,19 +298,23 @@ class Run:
         self.guidance_count = 0
 
     # ----------------------------------------------------------------- acting
+    def streams(self, rows: np.ndarray) -> np.ndarray:
+        """[S * k, ...] host rows -> [S, k, ...], the learner's layout."""
+        return rows.reshape(len(self.seeds), self.k, *rows.shape[1:])
+
     def act_step(self) -> None:
-        """One environment step for every seed, stored in the replay."""
+        """One step of each of every seed's k environments, stored in the replay."""
         cfg, envs_ = self.cfg, self.train_envs
         eps = epsilon(cfg, self.t // cfg.steps_per_epoch)
         with self.timed("act_time"):
             actions, aux = self.learner.act(self.state.params, self.memory,
-                                            self.mesh.shard(envs_.obs), self.act_keys, self.t,
-                                            eps)
+                                            self.mesh.shard(self.streams(envs_.obs)),
+                                            self.act_keys, self.t, eps)
             # (Conditions on seeds are agreed across processes: every process must launch
             # the same jitted programs in the same order. With one process `any` is free.)
             if self.learner.uses_memory and self.mesh.any(self.pending.any()):
                 self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
-            actions = self.mesh.local(actions)
+            actions = self.mesh.local(actions).reshape(-1)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
@@ -308,26 +322,33 @@ class Run:
         if self.learner.uses_memory:
             self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
             if self.mesh.any(ended.any()):  # the final state is never acted on: encode it
-                phi_final = self.learner.encode(self.state.params, self.mesh.shard(next_obs))
+                phi_final = self.learner.encode(self.state.params,
+                                                self.mesh.shard(self.streams(next_obs)))
                 self._store_guidance(aux["phi"], phi_final, aux["g"], ended)
         for i in np.flatnonzero(ended):
-            self.train_returns[i].append(float(finished[i]))
-            with self.timed("env_time"):
-                envs_.reset(i)
+            self.train_returns[i // self.k].append(float(finished[i]))
+        with self.timed("env_time"):
+            envs_.reset_rows(np.flatnonzero(ended))
         if ended.any():
             self.replay.start(envs_.obs, ended)
 
     def _store_guidance(self, phi_tm1, phi_t, g_tm1, which: np.ndarray) -> None:
-        r_i = self.mesh.local(self.learner.guidance(self.state.params, phi_tm1, phi_t, g_tm1))
+        r_i = self.mesh.local(self.learner.guidance(self.state.params, phi_tm1, phi_t,
+                                                    g_tm1)).reshape(-1)
         self.replay.set_guidance(r_i, which)
-        self.guidance_sum += np.where(which, r_i, 0.0)
+        self.guidance_sum += self.train_envs.per_seed(np.where(which, r_i, 0.0))
         self.guidance_count += int(which.sum())
 
     # --------------------------------------------------------------- learning
+    def updates_due(self) -> int:
+        """Updates the last `act_step` called for: one per `update_every` steps crossed."""
+        ue = self.cfg.update_every
+        return self.t // ue - (self.t - self.k) // ue
+
     def learn_step(self) -> None:
         """One update of every seed, once each seed's buffer holds a batch."""
         cfg = self.cfg
-        if self.t % cfg.update_every or self.mesh.any(self.replay.size().min() < cfg.batch_size):
+        if self.mesh.any(self.replay.size().min() < cfg.batch_size):
             return
         refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
         if refresh_due and self.learner.uses_memory:
@@ -395,9 +416,9 @@ class Run:
         step = 0
         while self.mesh.any((done < E).any()):
             actions, _ = self.learner.act(self.state.params, self.memory,
-                                          self.mesh.shard(envs_.obs), self.eval_keys,
+                                          self.mesh.shard(envs_.obs[:, None]), self.eval_keys,
                                           epoch * 1_000_000 + step, self.cfg.eval_epsilon)
-            _, _, term, trunc, finished = envs_.step(self.mesh.local(actions), done < E)
+            _, _, term, trunc, finished = envs_.step(self.mesh.local(actions)[:, 0], done < E)
             for i in np.flatnonzero(term | trunc):
                 returns[i].append(float(finished[i]))
                 done[i] += 1
@@ -428,7 +449,7 @@ class Run:
                         train_episode_returns=self.train_returns[i],
                         train_episodes=len(self.train_returns[i]),
                         guidance_mean=float(guidance[i]),
-                        env_restarts=int(self.train_envs.restarts[i]
+                        env_restarts=int(self.train_envs.per_seed(self.train_envs.restarts)[i]
                                          + self.eval_envs.restarts[i]))
             line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
             line.update(epoch_time=epoch_time, wall_time=wall_time,
@@ -618,8 +639,9 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                     if run.learner.uses_memory and cfg.memory_refresh == 0:
                         run.refresh_memory()
                 run.act_step()
-                run.t += 1
-                run.learn_step()
+                run.t += cfg.envs_per_seed
+                for _ in range(run.updates_due()):
+                    run.learn_step()
                 bar.update(task, completed=run.t)
                 if run.t % spe:
                     continue

@@ -19,6 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
     (["smoke", "--seeds", "0"], "--seeds must be >= 1"),
     (["smoke", "--batch-size", "512"], "--batch-size must not exceed replay_capacity (256)"),
     (["smoke", "--eps-decay", "1.5"], "--eps-decay must lie in (0, 1]"),
+    (["smoke", "--envs-per-seed", "0"], "--envs-per-seed must be >= 1"),
+    (["smoke", "--envs-per-seed", "5"], "--steps-per-epoch must be a multiple of "
+     "--envs-per-seed 5"),
+    (["smoke", "--envs-per-seed", "3", "--steps-per-epoch", "30"],
+     "--replay-capacity must be a multiple of --envs-per-seed 3"),
     (["smoke", "--expert", "/nonexistent/x.npz"], "make expert TASK=basic"),
 ])
 def test_bad_input_exits_2_with_a_message_and_writes_nothing(argv, message, tmp_path, capsys):

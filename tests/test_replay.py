@@ -124,3 +124,34 @@ def test_bad_sizes_are_refused():
     with pytest.raises(RuntimeError, match="start"):
         buf.add(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1, bool), np.zeros(1, bool),
                 np.zeros((1, *OBS), np.uint8))
+
+
+def test_streams_are_rings_of_their_own_and_a_seed_samples_across_them():
+    """k environments per seed: rows s*k + j, capacity/k slots each, sampled as one buffer."""
+    S, k, C = 2, 2, 32
+    buf = Replay(S, C, OBS, 3, [0, 1], streams=k)
+    assert buf.frames.shape == (S * k, C // k, *OBS) and buf.num_rows == S * k
+    # Row r's frame values live in [60 r, 60 r + 59]: a window that crossed rows would mix.
+    buf.start(np.stack([_frame(60 * r) for r in range(S * k)]))
+    for t in range(1, 40):
+        ended = np.array([t % 7 == 0, False, t % 5 == 0, False])
+        buf.add(np.arange(S * k, dtype=np.int32), np.full(S * k, t, np.float32),
+                np.zeros(S * k, np.float32), ended, np.zeros(S * k, bool),
+                np.stack([_frame(60 * r + t) for r in range(S * k)]))
+        if ended.any():
+            buf.start(np.stack([_frame(60 * r + 50) for r in range(S * k)]), ended)
+    assert buf.size().shape == (S,)
+    np.testing.assert_array_equal(buf.size(), buf.valid.reshape(S, -1).sum(1))
+    b = buf.sample(256)
+    rows = b.action  # the action stored is the row number
+    assert set(np.unique(rows[0])) == {0, 1} and set(np.unique(rows[1])) == {2, 3}
+    for x in (b.obs, b.obs_tp1, b.obs_tpn):
+        np.testing.assert_array_equal(x[..., 0, 0, 0] // 60, rows)  # never another row's
+    # One stream is the one-stream buffer, draw for draw.
+    one = Replay(1, 16, OBS, 3, [5], streams=1)
+    same = Replay(1, 16, OBS, 3, [5])
+    _fill(one, [(20, "none")])
+    _fill(same, [(20, "none")])
+    np.testing.assert_array_equal(one.sample(8).obs, same.sample(8).obs)
+    with pytest.raises(ValueError, match="split evenly over 3 stream"):
+        Replay(1, 32, OBS, 3, [0], streams=3)

@@ -106,3 +106,14 @@ def test_config_checks():
     with pytest.raises(ValueError, match="teacher"):
         ST.SelfTeachConfig(teacher="worst")
     assert jnp.asarray(ST.SelfTeachConfig().states) == 10_000
+
+
+def test_last_states_interleave_a_seeds_streams_newest_first():
+    C = 4  # one seed, two streams of 4 slots; frame value = 10 * stream + step
+    frames = np.array([[0, 1, 2, 3], [10, 11, 12, 13]], np.uint8).reshape(2, C, 1, 1, 1)
+    valid = np.array([[1, 1, 1, 0], [1, 1, 1, 0]], bool)
+    head = np.array([3, 3])
+    out = ST.last_states({"frames": frames, "valid": valid, "head": head}, 4, streams=2)
+    np.testing.assert_array_equal(out[0, :, 0, 0, 0], [11, 1, 12, 2])
+    assert ST.last_states({"frames": frames, "valid": valid, "head": head}, 99,
+                          streams=2).shape[:2] == (1, 6)

@@ -178,3 +178,35 @@ def test_a_failed_engine_is_restarted_and_changes_nothing_else(fault, reference,
     assert [m["env_restarts"] for m in lines if m["epoch"] == 2] == [1, 0]
     strip = lambda ms: [{k: v for k, v in m.items() if k != "env_restarts"} for m in ms]  # noqa: E731
     assert strip(lines) == strip(ref)
+
+
+def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path,
+                                                                         expert_file):
+    """`--envs-per-seed 2`: two replay streams per seed; a SIGINT and resume changes nothing."""
+    from sgrl import selfteach
+    from sgrl.train import load_trained
+
+    args = lambda run: smoke(run, expert_file, "--seeds", "2", "--epochs", "2",  # noqa: E731
+                             "--envs-per-seed", "2")
+    full = tmp_path / "full"
+    run_exp(args(full))
+    run = tmp_path / "interrupted"
+    proc = exp(args(run))
+    deadline = time.time() + 300
+    while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out
+    run_exp(args(run))
+    assert det(run) == det(full)
+    lines = read_metrics(full / "metrics.jsonl")
+    # Steps count both environments: 24 per epoch and seed, as with one. Updates come
+    # two per lockstep step (update_every 1) once a seed's two streams hold a batch (8).
+    assert [m["env_steps"] for m in lines] == [24, 24, 48, 48]
+    assert lines[-1]["updates"] == sum(2 for t in range(2, 49, 2) if t >= 8)
+    assert np.isfinite(lines[-1]["td_loss"]) and lines[-1]["guidance_mean"] != 0
+    # Self-teaching reads both streams of each seed from the checkpoint.
+    trained = load_trained(full)
+    states = selfteach.last_states(selfteach.load_replay(full, trained), 100, streams=2)
+    assert states.shape[:2] == (2, 48)  # every state each seed's two streams acted on
