@@ -9,6 +9,7 @@ STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 TASK   ?= basic
 SEEDS  ?= 1
+ENVS_PER_SEED ?= 1
 AGENT  ?= ours
 PRESET ?= cpu
 PROFILE ?= paper
@@ -40,7 +41,8 @@ bench: $(STAMP)
 # Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN.
 exp: $(STAMP) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
 	$(PY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
-	  --seeds $(SEEDS) --expert $(EXPERT_FILE) --run-dir $(RUN_DIR) $(ARGS)
+	  --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) \
+	  --run-dir $(RUN_DIR) $(ARGS)
 
 # Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
 expert: $(STAMP)
