@@ -194,12 +194,13 @@ def evaluate_trained(trained, episodes: int, *, which: str = "best",
       {keep: f64[S, E]}.
     """
     params = {"best": trained.best_params, "latest": trained.params}[which]
+    trained_memory = {"best": trained.best_memory, "latest": trained.memory}[which]
     seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
     evaluator = Evaluator(trained.lcfg, env_fn_for(trained.cfg), seeds)
     try:
         out = {}
         for keep in keeps:
-            memory = trained.memory
+            memory = trained_memory
             if trained.lcfg.agent == "ours" and keep < 1:
                 memory = memory.replace(mask=dropout_mask(np.asarray(memory.mask), seeds, keep))
             out[keep] = evaluator.run(params, memory, episodes, epsilon)
@@ -225,9 +226,15 @@ def write_json(path: str | os.PathLike, obj: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+# How a model's memory cache is made for evaluation; part of every cached result, so
+# that results made otherwise are recomputed. (Until session 3 the best models were
+# evaluated with the latest parameters' cache: another encoder's keys.)
+MEMORY_CACHE = "encoded by the evaluated parameters"
+
+
 def provenance(trained) -> dict[str, Any]:
     """What a cached result depends on: the checkpoint step and each seed's best epoch."""
-    return {"checkpoint_step": int(trained.step),
+    return {"checkpoint_step": int(trained.step), "memory_cache": MEMORY_CACHE,
             "best_epoch": np.asarray(trained.best_epoch).tolist(),
             "seeds": [trained.cfg.seed + i for i in range(trained.cfg.seeds)]}
 

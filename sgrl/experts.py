@@ -662,7 +662,8 @@ class TrainedPolicy:
         best evaluation return (the paper used its best DQN as the expert).
 
     The policy is greedy; `collect` adds its own ε-exploration. An `ours` run works as
-    well (its memory as trained is used); the CLI name is `dqn:<run_dir>[@<seed_index>]`.
+    well (its memory, encoded by the best parameters, is used); the CLI name is
+    `dqn:<run_dir>[@<seed_index>]`.
     """
 
     def __init__(self, run_dir: str | os.PathLike, seed_index: int | None = None):
@@ -681,8 +682,8 @@ class TrainedPolicy:
         self.seed = trained.cfg.seed + index
         self.best_return = float(trained.best_return[index])
         self.params = pick(trained.best_params)
-        self.memory = (trained.memory.replace(mask=trained.memory.mask[index],
-                                              cache=trained.memory.cache[index])
+        best = trained.best_memory  # (its cache encoded by the best parameters)
+        self.memory = (best.replace(mask=best.mask[index], cache=best.cache[index])
                        if trained.lcfg.agent == "ours" else None)
         act = make_act(trained.lcfg)
         # Greedy acting draws nothing, but `act` takes a key: it is made inside jit from

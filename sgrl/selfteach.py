@@ -279,8 +279,9 @@ def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),
     seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
     states = last_states(load_replay(run_dir, trained), scfg.states,
                          trained.cfg.envs_per_seed)
-    teacher = trained.best_params if scfg.teacher == "best" else trained.params
-    labels = label_seeds(trained.lcfg, teacher, trained.memory, states)
+    teacher, memory = ((trained.best_params, trained.best_memory) if scfg.teacher == "best"
+                       else (trained.params, trained.memory))
+    labels = label_seeds(trained.lcfg, teacher, memory, states)
     log = (lambda n, loss: print(f"  self-teaching {n}/{scfg.steps}: loss "  # noqa: E731
                                  f"{np.round(loss, 3).tolist()}", flush=True)) if verbose else None
     params, info = train_student(seeds, trained.lcfg, teacher, states, labels, scfg, log)

@@ -184,19 +184,24 @@ class Learner:
         self.encode = jax.jit(mesh.shard_map(encode, 0, 0))
         guidance = jax.vmap(jax.vmap(L.guidance_reward, in_axes=(None, 0, 0, 0)))  # [S, k]
         self.guidance = jax.jit(mesh.shard_map(guidance, 0, 0))
-        refresh = L.make_refresh(lcfg)
-
-        def refresh_seeds(params, memory):
-            # Seeds in turn inside one program: a vmapped refresh (batched per-seed
-            # convolutions over F frames) took 1.27 x the seeds' refreshes in turn here.
-            def one(p_and_mask):
-                p, mask = p_and_mask
-                return refresh(p, memory.replace(mask=mask, cache=memory.cache[0])).cache
-
-            return memory.replace(cache=jax.lax.map(one, (params, memory.mask)))
-
-        self.refresh = jax.jit(mesh.shard_map(refresh_seeds, (0, axes), axes),
+        self.refresh = jax.jit(mesh.shard_map(make_refresh_seeds(lcfg), (0, axes), axes),
                                compiler_options=L.compiler_options("refresh"))
+
+
+def make_refresh_seeds(lcfg: L.LearnerConfig):
+    """`refresh(params [S], memory [S]) -> memory`: each seed's cache re-encoded by its φ."""
+    refresh = L.make_refresh(lcfg)
+
+    def refresh_seeds(params, memory):
+        # Seeds in turn inside one program: a vmapped refresh (batched per-seed
+        # convolutions over F frames) took 1.27 x the seeds' refreshes in turn here.
+        def one(p_and_mask):
+            p, mask = p_and_mask
+            return refresh(p, memory.replace(mask=mask, cache=memory.cache[0])).cache
+
+        return memory.replace(cache=jax.lax.map(one, (params, memory.mask)))
+
+    return refresh_seeds
 
 
 def _finite_or_unchanged(update):
@@ -549,7 +554,11 @@ class Trained:
     Attributes:
       cfg: the run's resolved config; lcfg: its learner config.
       params, best_params: [S]-stacked parameters, latest and each seed's best.
-      memory: the [S]-seeded expert memory (cache and mask as trained).
+      memory: the [S]-seeded expert memory (cache and mask as trained: the cache is
+        φ of the latest parameters' last refresh).
+      best_memory: the same memory with each seed's cache re-encoded by its best
+        parameters' encoder — the memory the best model is defined with. (The latest
+        cache would give the best model another model's keys.)
       best_epoch, best_return: per seed, when the best model was evaluated and its return.
       step: environment steps per seed at the checkpoint.
     """
@@ -559,6 +568,7 @@ class Trained:
     params: Any
     best_params: Any
     memory: subgoals.Memory
+    best_memory: subgoals.Memory
     best_epoch: np.ndarray
     best_return: np.ndarray
     step: int
@@ -587,9 +597,13 @@ def load_trained(run_dir: str | os.PathLike) -> Trained:
         raise RunError(f"{run_dir} has no checkpoint yet")
     step, item, _, host, _ = out
     hosts = host.get("processes", [host])  # (one record per process that trained it)
+    memory = memory.replace(cache=item["cache"], mask=item["mask"])
+    best_memory = memory
+    if lcfg.agent == "ours":
+        refresh = jax.jit(make_refresh_seeds(lcfg), compiler_options=L.compiler_options("refresh"))
+        best_memory = refresh(item["best_params"], memory)
     return Trained(cfg=cfg, lcfg=lcfg, params=item["train"].params,
-                   best_params=item["best_params"],
-                   memory=memory.replace(cache=item["cache"], mask=item["mask"]),
+                   best_params=item["best_params"], memory=memory, best_memory=best_memory,
                    best_epoch=np.concatenate([h["best_epoch"] for h in hosts]),
                    best_return=np.concatenate([h["best_return"] for h in hosts]), step=step)
 

@@ -210,3 +210,26 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
     trained = load_trained(full)
     states = selfteach.last_states(selfteach.load_replay(full, trained), 100, streams=2)
     assert states.shape[:2] == (2, 48)  # every state each seed's two streams acted on
+
+
+def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
+    """Evaluating a seed's best model needs φ_best over the expert frames, not the cache of
+    the latest parameters (another encoder's keys: issue 6's first Table 1 for `ours`)."""
+    import jax
+
+    from sgrl import learner as L
+    from sgrl.train import load_trained
+
+    trained = load_trained(reference)
+    enc = L.encoder(trained.lcfg, trained.lcfg.act_impl)
+    frames = np.asarray(trained.memory.frames)
+    for i in range(trained.cfg.seeds):
+        best = jax.tree.map(lambda x: x[i], trained.best_params)
+        want = np.asarray(enc.apply(best["encoder"], frames))
+        np.testing.assert_allclose(trained.best_memory.cache[i], want, rtol=1e-4, atol=1e-4)
+        # The latest cache is φ at the last epoch's start (memory_refresh 0): the best
+        # model's own only if its epoch ended there.
+        at_last_refresh = trained.best_epoch[i] == trained.cfg.epochs - 2
+        assert np.allclose(trained.memory.cache[i], want, rtol=1e-3, atol=1e-3) == \
+            at_last_refresh
+    np.testing.assert_array_equal(trained.best_memory.mask, trained.memory.mask)
