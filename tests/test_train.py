@@ -224,7 +224,7 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
     enc = L.encoder(trained.lcfg, trained.lcfg.act_impl)
     frames = np.asarray(trained.memory.frames)
     for i in range(trained.cfg.seeds):
-        best = jax.tree.map(lambda x: x[i], trained.best_params)
+        best = jax.tree.map(lambda x, i=i: x[i], trained.best_params)
         want = np.asarray(enc.apply(best["encoder"], frames))
         np.testing.assert_allclose(trained.best_memory.cache[i], want, rtol=1e-4, atol=1e-4)
         # The latest cache is φ at the last epoch's start (memory_refresh 0): the best
