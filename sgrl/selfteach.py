@@ -14,7 +14,8 @@ Decisions (docs/experiments.md):
   environment is run to get them, and they are the states the agent visited at
   the end of training, as the paper describes.
 * **Teacher**: each seed's best model (`teacher="best"`, the one Table 1 and the
-  memory-dropout rows evaluate), with its memory as trained.
+  memory-dropout rows evaluate), with the memory its own encoder gives
+  (`Trained.best_memory`).
 * **Initialization**: μ's encoder starts from the teacher's learned encoder and is
   fine-tuned with a fresh policy head (`init="learned"`); `init="fresh"` trains
   it from scratch. Learned init is "the same encoder" of the issue and reaches
