@@ -68,7 +68,11 @@ def prepare_run_dir(cfg: Config) -> bool:
     run = Path(cfg.run_dir)
     saved = run / "config.json"
     if saved.exists():
-        old = json.loads(saved.read_text())
+        # A field added to Config after the run started is absent from its config.json;
+        # its default is what that run did (each new field's default keeps the old
+        # behaviour), so it is read as the default rather than refused as a change.
+        defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+        old = {**defaults, **json.loads(saved.read_text())}
         new = dataclasses.asdict(cfg)
         diff = sorted(k for k in set(old) | set(new)
                       if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)

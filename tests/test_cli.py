@@ -71,3 +71,23 @@ def test_bad_expert_data_exits_2_and_touches_nothing(damage, message, tmp_path, 
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
     assert path.read_bytes() == before and not (tmp_path / "run").exists()
+
+
+def test_a_run_from_before_a_config_field_existed_still_resumes(tmp_path):
+    """config.json of an older sgrl lacks fields added since (e.g. envs_per_seed): they
+    read as their defaults, which keep the old behaviour; a real change is still refused."""
+    import dataclasses
+    import json
+
+    from sgrl.train import RunError, prepare_run_dir
+
+    cfg = resolve(dataclasses.replace(preset("smoke"), run_dir=str(tmp_path / "run")))
+    assert prepare_run_dir(cfg) is False
+    saved = tmp_path / "run" / "config.json"
+    old = json.loads(saved.read_text())
+    del old["envs_per_seed"], old["devices"]
+    saved.write_text(json.dumps(old))
+    assert prepare_run_dir(cfg) is True
+    assert json.loads(saved.read_text())["envs_per_seed"] == 1  # rewritten in full
+    with pytest.raises(RunError, match="envs_per_seed: 1 -> 2"):
+        prepare_run_dir(dataclasses.replace(cfg, envs_per_seed=2))
