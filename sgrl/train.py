@@ -519,7 +519,9 @@ class Run:
         self.guidance_sum = np.asarray(host["guidance_sum"])
         self.guidance_count = host["guidance_count"]
         self.pending = np.asarray(host["pending"], bool)
-        as_f32 = lambda x: None if x is None else jnp.asarray(x, jnp.float32)  # noqa: E731
+        # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
+        as_f32 = lambda x: None if x is None else jnp.asarray(  # noqa: E731
+            np.reshape(x, (len(self.seeds), self.k, -1)), jnp.float32)
         self.prev_phi, self.prev_g = as_f32(host["prev_phi"]), as_f32(host["prev_g"])
         if self.prev_phi is not None:
             self.prev_phi, self.prev_g = self.mesh.shard((self.prev_phi, self.prev_g))
