@@ -233,3 +233,23 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
         assert np.allclose(trained.memory.cache[i], want, rtol=1e-3, atol=1e-3) == \
             at_last_refresh
     np.testing.assert_array_equal(trained.best_memory.mask, trained.memory.mask)
+
+
+def test_a_checkpoint_from_before_envs_per_seed_resumes_exactly(reference, tmp_path,
+                                                                 expert_file):
+    """A run written by the sgrl of session 2 (no `envs_per_seed` in config.json, the
+    pending guidance state as [S, H]) is resumed, here extended by an epoch, exactly."""
+    run = tmp_path / "old"
+    run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "2"))
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["envs_per_seed"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    meta = run / "checkpoints" / "48" / "host" / "metadata"
+    host = json.loads(meta.read_text())
+    for record in host["processes"]:
+        assert record["prev_phi"] is not None  # (ours: a guidance reward is pending)
+        record["prev_phi"] = [row[0] for row in record["prev_phi"]]  # [S, 1, H] -> [S, H]
+        record["prev_g"] = [row[0] for row in record["prev_g"]]
+    meta.write_text(json.dumps(host))
+    run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
+    assert det(run) == det(reference)
