@@ -349,16 +349,20 @@ class Run:
         self.guidance_count += int(which.sum())
 
     # --------------------------------------------------------------- learning
-    def updates_due(self) -> int:
-        """Updates the last `act_step` called for: one per `update_every` steps crossed."""
-        ue = self.cfg.update_every
-        return self.t // ue - (self.t - self.k) // ue
+    def learn(self) -> None:
+        """The updates the last `act_step` called for — one per `update_every` environment
+        steps it crossed (k steps, one per environment) — once each seed's buffer holds a
+        batch. (The buffer does not change between them: it is checked once.)"""
+        ue, cfg = self.cfg.update_every, self.cfg
+        due = self.t // ue - (self.t - self.k) // ue
+        if not due or self.mesh.any(self.replay.size().min() < cfg.batch_size):
+            return
+        for _ in range(due):
+            self.learn_step()
 
     def learn_step(self) -> None:
-        """One update of every seed, once each seed's buffer holds a batch."""
+        """One update of every seed."""
         cfg = self.cfg
-        if self.mesh.any(self.replay.size().min() < cfg.batch_size):
-            return
         refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
         if refresh_due and self.learner.uses_memory:
             self.refresh_memory()
@@ -448,6 +452,7 @@ class Run:
                 means[name] = np.mean(np.stack([np.asarray(m[name]) for m in stacked]), 0)
         guidance = self.guidance_sum / max(1, self.guidance_count / len(self.seeds))
         env_steps = cfg.steps_per_epoch
+        train_restarts = self.train_envs.per_seed(self.train_envs.restarts)
         lines = []
         for i, seed in enumerate(self.seeds):
             line = dict(task=cfg.task, agent=cfg.agent, seed=seed, epoch=epoch,
@@ -458,8 +463,7 @@ class Run:
                         train_episode_returns=self.train_returns[i],
                         train_episodes=len(self.train_returns[i]),
                         guidance_mean=float(guidance[i]),
-                        env_restarts=int(self.train_envs.per_seed(self.train_envs.restarts)[i]
-                                         + self.eval_envs.restarts[i]))
+                        env_restarts=int(train_restarts[i] + self.eval_envs.restarts[i]))
             line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
             line.update(epoch_time=epoch_time, wall_time=wall_time,
                         env_steps_per_s=env_steps * cfg.seeds / epoch_time,
@@ -659,9 +663,8 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
                     if run.learner.uses_memory and cfg.memory_refresh == 0:
                         run.refresh_memory()
                 run.act_step()
-                run.t += cfg.envs_per_seed
-                for _ in range(run.updates_due()):
-                    run.learn_step()
+                run.t += run.k
+                run.learn()
                 bar.update(task, completed=run.t)
                 if run.t % spe:
                     continue
