@@ -36,6 +36,8 @@ class Args:
     """A task, a comma-separated list, or `all`."""
     seeds: int = 1
     """Seeds per agent (trained together in one process)."""
+    envs_per_seed: int = 1
+    """Training environments per seed, stepped in lockstep (README, "Scale-out")."""
     preset: str = "cpu"
     """Training preset: paper (700 epochs), cpu (40) or smoke."""
     agents: str = ",".join(PAPER_AGENTS)
@@ -73,7 +75,8 @@ def parse_list(text: str, valid: tuple[str, ...], what: str) -> list[str]:
 def run_config(args: Args, task: str, agent: str, expert: Path) -> Config:
     """The resolved config of one (task, agent) run."""
     base = preset(args.preset)
-    over = dict(task=task, agent=agent, seeds=args.seeds, profile=args.profile,
+    over = dict(task=task, agent=agent, seeds=args.seeds, envs_per_seed=args.envs_per_seed,
+                profile=args.profile,
                 expert=str(expert), plot=args.plot,
                 run_dir=str(Path(args.root) / args.preset / task / agent))
     if args.epochs is not None:
@@ -90,11 +93,16 @@ def is_finished(cfg: Config) -> bool:
     return done >= {cfg.seed + i for i in range(cfg.seeds)}
 
 
+def expert_path(args: Args, task: str) -> Path:
+    """Where the task's scripted dataset is (or will be collected)."""
+    return Path(args.expert_dir) / f"{task}-{args.profile}-scripted.npz"
+
+
 def ensure_expert(args: Args, task: str) -> Path:
     """The task's scripted dataset, collected first if it is missing."""
     from sgrl import experts
 
-    path = Path(args.expert_dir) / f"{task}-{args.profile}-scripted.npz"
+    path = expert_path(args, task)
     if not path.exists():
         print(f"[{task}] collecting the scripted expert dataset -> {path}", flush=True)
         experts.run(experts.Args(task=task, profile=args.profile, expert="scripted", out=path))
@@ -147,10 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tasks = parse_list(args.tasks, TASK_NAMES, "task")
         agents = parse_list(args.agents, AGENTS, "agent")
-        preset(args.preset)  # refuse an unknown preset before any work
+        preset(args.preset)  # refuse an unknown preset or bad settings before any work
         for task in tasks:
-            expert = ensure_expert(args, task)
-            configs = [run_config(args, task, agent, expert) for agent in agents]
+            for agent in agents:
+                run_config(args, task, agent, expert_path(args, task))
+        for task in tasks:
+            configs = [run_config(args, task, agent, ensure_expert(args, task))
+                       for agent in agents]
             for cfg in configs:
                 train_one(cfg)
             if args.evaluate:

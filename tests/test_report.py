@@ -99,6 +99,18 @@ def test_report_matches_its_sources(paper_runs, tmp_path, monkeypatch, capsys):
     assert "finished (2 epochs)" in capsys.readouterr().out
 
 
+def test_paper_refuses_bad_settings_before_any_work(tmp_path, capsys):
+    """A bad --envs-per-seed is refused before the expert data is collected."""
+    argv = ["--tasks", "basic", "--preset", "smoke", "--expert-dir", str(tmp_path / "experts"),
+            "--root", str(tmp_path / "runs")]
+    assert paper.main([*argv, "--envs-per-seed", "0"]) == 2
+    assert "--envs-per-seed must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "experts").exists() and not (tmp_path / "runs").exists()
+    cfg = paper.run_config(paper.Args(envs_per_seed=2, preset="smoke"), "basic", "ours",
+                           tmp_path / "x.npz")
+    assert cfg.envs_per_seed == 2
+
+
 def test_paper_refuses_unknown_names(capsys):
     assert paper.main(["--tasks", "doom2"]) == 2
     assert "unknown task" in capsys.readouterr().err
