@@ -18,6 +18,8 @@ RUN    ?=
 ARGS   ?=
 EXPERT_FILE := data/experts/$(TASK)-$(PROFILE)-$(EXPERT).npz
 RUN_DIR := $(if $(RUN),$(RUN),runs/$(TASK)-$(AGENT)-$(PRESET)-s$(SEEDS))
+# Every command runs under mimalloc (sgrl/allocator.py says why; SGRL_ALLOCATOR=system opts out).
+RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
 .PHONY: install test test-fast bench exp expert paper report lint clean
 
@@ -30,33 +32,34 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -ra $(ARGS)
+	$(RUNPY) -m pytest -q -ra $(ARGS)
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -ra -m "not slow" $(ARGS)
+	$(RUNPY) -m pytest -q -ra -m "not slow" $(ARGS)
 
 bench: $(STAMP)
-	$(PY) -m experiments.bench $(ARGS)
+	$(RUNPY) -m experiments.bench $(ARGS)
 
 # Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN.
 exp: $(STAMP) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
-	$(PY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
+	$(RUNPY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
 	  --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) \
 	  --run-dir $(RUN_DIR) $(ARGS)
 
 # Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
 expert: $(STAMP)
-	$(PY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
+	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
 
 $(EXPERT_FILE): | $(STAMP)
-	$(PY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
+	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
 
 # The paper's comparison (agents x TASK, or TASK=all), resumable; then its tables and plots.
 paper: $(STAMP)
-	$(PY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --preset $(PRESET) $(ARGS)
+	$(RUNPY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) \
+	  --preset $(PRESET) $(ARGS)
 
 report: $(STAMP)
-	$(PY) -m experiments.report $(ARGS)
+	$(RUNPY) -m experiments.report $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

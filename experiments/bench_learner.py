@@ -6,9 +6,14 @@ on a noisy shared CPU.
 
     python -m experiments.bench learner          # the whole table
     python -m experiments.bench_learner --quick  # fewer repetitions
+    python -m experiments.bench_learner --no-grid --allocators  # skip the option grid
 """
 
+import json
+import os
+import resource
 import statistics
+import subprocess
 import sys
 import time
 from functools import partial
@@ -17,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import learner, subgoals
+from sgrl import allocator, learner, subgoals
 
 B, N_PAIRS, SHAPE, N_STEP, A = 64, 10_000, (80, 80, 1), 5, 4
 REPS = 5
@@ -237,17 +242,75 @@ def bench_seeds(rng, memory):
     return out
 
 
+def _allocator_child() -> None:
+    """One process's dqn update times and minor page faults per update, as JSON."""
+    rng = np.random.default_rng(0)
+    cfg = learner.LearnerConfig(agent="dqn", num_actions=A)
+    step = update_step(cfg, learner.compiler_options("update"), rng, make_memory(rng, cfg))
+    for _ in range(3):
+        jax.block_until_ready(step())
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    times = []
+    for _ in range(REPS):
+        t = time.perf_counter()
+        jax.block_until_ready(step())
+        times.append(time.perf_counter() - t)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+    print(json.dumps({"allocator": allocator.active(), "times": times,
+                      "faults_per_update": faults / REPS}))
+
+
+def bench_allocators(rounds: int = 2) -> dict:
+    """dqn update under glibc's malloc and under mimalloc (``sgrl.allocator``).
+
+    An allocator is fixed when a process starts, so each is timed in fresh
+    processes, alternated over ``rounds`` so that drifts of a shared CPU hit
+    both. Returns {allocator: median seconds per update}.
+    """
+    base = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MIMALLOC_PURGE_DELAY")}
+    envs = {"system": {**base, "SGRL_ALLOCATOR": "system"},
+            "mimalloc": {**base, **allocator.environ(base)}}
+    if not envs["mimalloc"].get("LD_PRELOAD"):
+        row("dqn update, allocator=mimalloc", float("nan"), "updates/s",
+            "cmeel-mimalloc is not installed")
+        return {}
+    times, faults = {n: [] for n in envs}, {n: [] for n in envs}
+    for _ in range(rounds):
+        for name, env in envs.items():
+            out = subprocess.run([sys.executable, "-m", "experiments.bench_learner",
+                                  "--allocator-child", *(["--quick"] if REPS == 3 else [])],
+                                 env=env, capture_output=True, text=True, check=True)
+            res = json.loads(out.stdout.strip().splitlines()[-1])
+            if res["allocator"] != name:
+                raise RuntimeError(f"asked for {name}, the child ran under {res['allocator']}")
+            times[name] += res["times"]
+            faults[name].append(res["faults_per_update"])
+    med = {n: statistics.median(ts) for n, ts in times.items()}
+    for name in envs:
+        note = f"{statistics.median(faults[name]):,.0f} minor page faults per update"
+        if name == "mimalloc":
+            note += f"; {med['system'] / med['mimalloc']:.2f} × system"
+        row(f"dqn update, allocator={name} (fresh processes)", 1 / med[name], "updates/s", note)
+    return med
+
+
 def main(argv: list[str] | None = None) -> None:
     global REPS
     argv = sys.argv[1:] if argv is None else argv
     REPS = 3 if "--quick" in argv else REPS
+    if "--allocator-child" in argv:
+        _allocator_child()
+        return
     rng = np.random.default_rng(0)
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, "
-          f"{jax.device_count()} device(s), batch {B}, frames {SHAPE}; median of {REPS}")
+          f"{jax.device_count()} device(s), batch {B}, frames {SHAPE}; median of {REPS}; "
+          f"allocator {allocator.active()}")
     print(f"| {'measurement':<52} | {'value':>10} | {'unit':<14} | note")
     memory = make_memory(rng, learner.LearnerConfig())
     peak = peak_matmul()
     row("fp32 matmul 2048×2048 (jitted)", peak / 1e9, "GFLOP/s", "peak reference")
+    if "--allocators" in argv or "--no-grid" not in argv:
+        bench_allocators()
     if "--no-grid" not in argv:
         bench_update_grid(rng, memory)
     t_dqn, t_ours, achieved, t_refresh = bench_defaults(rng, memory, peak)

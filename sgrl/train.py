@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgrl import allocator, parallel, subgoals
 from sgrl import learner as L
-from sgrl import parallel, subgoals
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, ConfigError, learner_agent, resolve
@@ -649,7 +649,8 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
               f"{run.mesh.describe()}, preset {cfg.preset} -> {run.run_dir}"
               + (f" (resuming at step {run.t})" if run.t else ""))
         print(f"sgrl: replay {run.replay.bytes_per_seed() / 2**20:.1f} MiB per seed, expert "
-              f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs")
+              f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs, allocator "
+              f"{allocator.active()}")
         handlers = _catch_stop_signals(run)
         start = time.perf_counter()
         epoch_start = start
