@@ -224,6 +224,28 @@ def bench_defaults(rng, memory, peak):
     return t_dqn, t_ours, achieved, min(t_refresh.values())
 
 
+def bytes_per_seed_update(cfg, options, rng, memory, seeds: int) -> tuple[float, float]:
+    """XLA's cost analysis of the update: (bytes accessed, temp bytes) per seed.
+
+    ``seeds`` = 0 is the single-seed program; otherwise the vmapped one, divided
+    by the seed count. Compiles only; nothing is run.
+    """
+    if seeds:
+        state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
+            jax.random.split(jax.random.key(0), seeds))
+        memory = subgoals.broadcast_seeds(memory, seeds)
+        fn = jax.vmap(learner.make_update(cfg), (0, 0, subgoals.seed_axes(memory)))
+        batch = make_batch(rng, (seeds,))
+    else:
+        state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0))
+        fn, batch = learner.make_update(cfg), make_batch(rng)
+    compiled = jax.jit(fn, compiler_options=options).lower(state, batch, memory).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    n = max(seeds, 1)
+    return cost["bytes accessed"] / n, compiled.memory_analysis().temp_size_in_bytes / n
+
+
 def bench_seeds(rng, memory):
     """Seed-updates/s for S = 1, 2, 5 vmapped vs in turn; returns {S: (vmap, turn)}."""
     opts = learner.compiler_options("update")
@@ -239,6 +261,13 @@ def bench_seeds(rng, memory):
                 f"vmapped/in-turn = {t_turn / t_vmap:.2f}")
             if impl == "seed":
                 out[s] = (t_vmap, t_turn)
+    cfg = learner.LearnerConfig(agent="dqn", num_actions=A)
+    one, temp_one = bytes_per_seed_update(cfg, opts, rng, memory, 0)
+    five, temp_five = bytes_per_seed_update(cfg, opts, rng, memory, 5)
+    row("dqn update, bytes accessed per seed: 1 seed", one / 1e9, "GB",
+        f"XLA cost analysis; temp {temp_one / 2**20:.0f} MiB")
+    row("dqn update, bytes accessed per seed: 5 vmapped", five / 1e9, "GB",
+        f"{five / one:.2f} × one seed; temp {temp_five / 2**20:.0f} MiB per seed")
     return out
 
 
