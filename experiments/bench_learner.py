@@ -225,7 +225,8 @@ def bench_defaults(rng, memory, peak):
 
 
 def bytes_per_seed_update(cfg, options, rng, memory, seeds: int) -> tuple[float, float]:
-    """XLA's cost analysis of the update: (bytes accessed, temp bytes) per seed.
+    """XLA's cost analysis of the update: (bytes accessed, temp bytes) per seed, and
+    the seconds its trace and compile took.
 
     ``seeds`` = 0 is the single-seed program; otherwise the vmapped one, divided
     by the seed count. Compiles only; nothing is run.
@@ -239,35 +240,56 @@ def bytes_per_seed_update(cfg, options, rng, memory, seeds: int) -> tuple[float,
     else:
         state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0))
         fn, batch = learner.make_update(cfg), make_batch(rng)
+    start = time.perf_counter()
     compiled = jax.jit(fn, compiler_options=options).lower(state, batch, memory).compile()
+    seconds = time.perf_counter() - start
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     n = max(seeds, 1)
-    return cost["bytes accessed"] / n, compiled.memory_analysis().temp_size_in_bytes / n
+    return cost["bytes accessed"] / n, compiled.memory_analysis().temp_size_in_bytes / n, seconds
+
+
+SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
+    ("dqn, seed_vmap=loop", {}, (1, 2, 5)),
+    ("ours, seed_vmap=loop", {"agent": "ours"}, (5,)),
+    ("ours, seed_vmap=batched", {"agent": "ours", "seed_vmap": "batched"}, (5,)),
+    ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched"}, (2, 5)),
+    ("dqn, seed_vmap=batched, encoder=patches",
+     {"seed_vmap": "batched", "encoder_impl": "patches"}, (5,)),
+    ("dqn, seed_vmap=batched, encoder=lax+custom",
+     {"seed_vmap": "batched", "encoder_impl": "lax+custom"}, (2,)),
+)
 
 
 def bench_seeds(rng, memory):
-    """Seed-updates/s for S = 1, 2, 5 vmapped vs in turn; returns {S: (vmap, turn)}."""
+    """Seed-updates/s for S = 1, 2, 5 vmapped vs in turn; returns {S: (vmap, turn)}.
+
+    The returned times are sgrl's default (dqn, ``seed_vmap="loop"``); the other
+    rows are the formulations it was chosen over.
+    """
     opts = learner.compiler_options("update")
     out = {}
-    for impl, seeds in (("seed", (1, 2, 5)), ("patches", (5,)), ("lax+custom", (2,))):
-        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
+    for label, over, seeds in SEED_VARIANTS:
+        cfg = learner.LearnerConfig(**{"agent": "dqn", "num_actions": A, **over})
         for s in seeds:
             times = interleaved({"vmap": update_step(cfg, opts, rng, memory, seeds=s),
                                  "turn": in_turn_step(cfg, opts, rng, memory, s)})
             t_vmap, t_turn = times["vmap"], times["turn"]
-            row(f"{s} seeds, encoder={impl}: vmapped", s / t_vmap, "seed-updates/s")
-            row(f"{s} seeds, encoder={impl}: in turn", s / t_turn, "seed-updates/s",
+            row(f"{s} seeds, {label}: vmapped", s / t_vmap, "seed-updates/s")
+            row(f"{s} seeds, {label}: in turn", s / t_turn, "seed-updates/s",
                 f"vmapped/in-turn = {t_turn / t_vmap:.2f}")
-            if impl == "seed":
+            if not over:
                 out[s] = (t_vmap, t_turn)
-    cfg = learner.LearnerConfig(agent="dqn", num_actions=A)
-    one, temp_one = bytes_per_seed_update(cfg, opts, rng, memory, 0)
-    five, temp_five = bytes_per_seed_update(cfg, opts, rng, memory, 5)
+    one, temp_one, secs = bytes_per_seed_update(
+        learner.LearnerConfig(agent="dqn", num_actions=A), opts, rng, memory, 0)
     row("dqn update, bytes accessed per seed: 1 seed", one / 1e9, "GB",
-        f"XLA cost analysis; temp {temp_one / 2**20:.0f} MiB")
-    row("dqn update, bytes accessed per seed: 5 vmapped", five / 1e9, "GB",
-        f"{five / one:.2f} × one seed; temp {temp_five / 2**20:.0f} MiB per seed")
+        f"XLA cost analysis; temp {temp_one / 2**20:.0f} MiB; compiled in {secs:.1f} s")
+    for mode in ("loop", "batched"):
+        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, seed_vmap=mode)
+        five, temp_five, secs = bytes_per_seed_update(cfg, opts, rng, memory, 5)
+        row(f"dqn update, bytes accessed per seed: 5 vmapped, seed_vmap={mode}", five / 1e9,
+            "GB", f"{five / one:.2f} × one seed; temp {temp_five / 2**20:.0f} MiB per seed; "
+            f"compiled in {secs:.1f} s")
     return out
 
 

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sgrl import losses, subgoals
+from sgrl import losses, networks, subgoals
 from sgrl.networks import DQNHead, Encoder, FactorizedQ, PolicyHead
 from sgrl.subgoals import Memory
 
@@ -108,6 +108,11 @@ class LearnerConfig:
     convolution per seed under vmap), "patches" (im2col matmuls) or "conv" (reference)."""
     act_impl: str = "seed"
     """Encoder formulation in act and refresh."""
+    seed_vmap: str = "loop"
+    """How ``jax.vmap(update)`` runs: "loop" (the whole update once per seed, unrolled
+    in one program: ``networks.per_seed``) or "batched" (vmap traced through the
+    update, convolutions per seed as ``encoder_impl`` says). Same numbers; "loop"
+    moves 2.5× fewer bytes per seed on CPU (docs/method.md)."""
 
 
 class Batch(NamedTuple):
@@ -280,6 +285,10 @@ def make_update(cfg: LearnerConfig):
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              step=step), metrics
 
+    if cfg.seed_vmap == "loop":
+        return networks.per_seed(update)
+    if cfg.seed_vmap != "batched":
+        raise ValueError(f"seed_vmap must be 'loop' or 'batched', not {cfg.seed_vmap!r}")
     return update
 
 

@@ -21,6 +21,7 @@ Three formulations of the same function share one parameter layout:
 docs/method.md has the measurements.
 """
 
+import functools
 from collections.abc import Sequence
 from functools import partial
 
@@ -67,35 +68,75 @@ def _lax_conv(x, kernel):
     return lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=_DIMS)
 
 
-def _per_seed(f, fold: bool):
+def per_seed(f, fold: bool = False):
     """Wraps ``f`` so that ``jax.vmap`` runs it once per vmapped index (unrolled).
 
+    Arguments and results may be pytrees (typed PRNG keys included); unbatched
+    arguments are shared by every index, and every result comes back stacked.
     A vmap over per-seed weights would otherwise turn a convolution into a
-    grouped convolution, which XLA's CPU backend runs several times slower
-    than the same convolutions one after another. With ``fold``, a vmap whose
-    second argument (the weights) is not batched folds the vmapped axis into
-    the convolution's batch instead (one big convolution, not a loop).
+    grouped convolution, which XLA's CPU backend runs several times slower than
+    the same convolutions one after another; ``sgrl.learner.make_update`` uses
+    the same rule for the whole update (docs/method.md has the measurements).
+    With ``fold``, a vmap that batches only the first argument folds the vmapped
+    axis into that argument's leading axis instead (one big call, not a loop).
     """
-    f = jax.custom_batching.custom_vmap(f)
 
-    @f.def_vmap
-    def rule(axis_size, in_batched, *args):
-        if fold and in_batched[0] and not in_batched[1] and not any(in_batched[2:]):
-            x = args[0]
-            y = f(x.reshape(-1, *x.shape[2:]), *args[1:])
-            return y.reshape(axis_size, -1, *y.shape[1:]), True
-        pick = [(lambda a, i: a[i]) if b else (lambda a, i: a) for b in in_batched]
-        outs = [f(*[p(a, i) for p, a in zip(pick, args, strict=True)])
-                for i in range(axis_size)]
-        return jnp.stack(outs), True
+    @functools.wraps(f)
+    def wrapped(*args):
+        # Keys cross the custom_vmap boundary as raw key data: jax's key-reuse checker
+        # cannot see through a custom_vmap call and would count a key passed through
+        # (TrainState.key) as consumed.
+        leaves, tree = jax.tree.flatten(args)
+        impls = _key_impls(leaves)
+        out = {}  # the result's treedef and key impls, recorded when `body` is traced
 
-    return f
+        def body(*data):
+            ys, out["tree"] = jax.tree.flatten(f(*jax.tree.unflatten(tree, _wrap(data, impls))))
+            out["impls"] = _key_impls(ys)
+            return _unwrap(ys, out["impls"])
+
+        body = jax.custom_batching.custom_vmap(body)
+
+        @body.def_vmap
+        def rule(axis_size, in_batched, *data):
+            if fold and in_batched[0] and not any(in_batched[1:]):
+                x = data[0]
+                ys = body(x.reshape(-1, *x.shape[2:]), *data[1:])
+                return [y.reshape(axis_size, -1, *y.shape[1:]) for y in ys], [True] * len(ys)
+            per_index = [body(*[d[i] if b else d for d, b in zip(data, in_batched, strict=True)])
+                         for i in range(axis_size)]
+            ys = [jnp.stack(y) for y in zip(*per_index, strict=True)]
+            return ys, [True] * len(ys)
+
+        ys = body(*_unwrap(leaves, impls))
+        return jax.tree.unflatten(out["tree"], _wrap(ys, out["impls"]))
+
+    return wrapped
 
 
-_conv_fwd = _per_seed(_lax_conv, fold=True)
-_conv_dx = _per_seed(  # (dy, kernel, x) → dx
+def _key_impls(leaves: list) -> list:
+    """Each leaf's PRNG impl if it is a typed key, else None."""
+    return [jax.random.key_impl(x) if _is_key(x) else None for x in leaves]
+
+
+def _unwrap(leaves: list, impls: list) -> list:
+    return [jax.random.key_data(x) if m else x for x, m in zip(leaves, impls, strict=True)]
+
+
+def _wrap(leaves, impls: list) -> list:
+    return [jax.random.wrap_key_data(x, impl=m) if m else x
+            for x, m in zip(leaves, impls, strict=True)]
+
+
+def _is_key(x) -> bool:
+    dtype = getattr(x, "dtype", None)
+    return dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key)
+
+
+_conv_fwd = per_seed(_lax_conv, fold=True)
+_conv_dx = per_seed(  # (dy, kernel, x) → dx
     lambda dy, k, x: jax.vjp(lambda x: _lax_conv(x, k), x)[1](dy)[0], fold=True)
-_conv_dw = _per_seed(  # (x, dy, kernel) → dkernel
+_conv_dw = per_seed(  # (x, dy, kernel) → dkernel
     lambda x, dy, k: jax.vjp(lambda k: _lax_conv(x, k), k)[1](dy)[0], fold=False)
 
 

@@ -107,6 +107,25 @@ def test_different_seed_keys_give_different_params():
             assert not np.allclose(leaf[0], leaf[1]) and not np.allclose(leaf[1], leaf[2])
 
 
+def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
+    """Under jax.vmap, the update runs once per seed in one program, so XLA's cost
+    analysis counts about the single-seed program's bytes for every seed (here
+    1.08×: the per-seed slices and stacks; 1.01× at 80×80). Measured when this test
+    was written: ``seed_vmap="batched"`` gives 1.78× here (2.44× at 80×80)."""
+    update, batch = learner.make_update(CFG), make_batch(np.random.default_rng(7))
+    state = init(jax.random.key(7), CFG, SHAPE)
+
+    def bytes_accessed(fn, *args):
+        cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+        return (cost[0] if isinstance(cost, list) else cost)["bytes accessed"]
+
+    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x, x, x]), tree)  # noqa: E731
+    mem = subgoals.broadcast_seeds(memory, 3)
+    per_seed = bytes_accessed(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
+                              stack(state), stack(batch), mem) / 3
+    assert per_seed <= 1.2 * bytes_accessed(update, state, batch, memory)
+
+
 def test_update_traces_once_across_new_data_and_masks(memory, jit_update):
     update = jit_update  # wrapped in chex.assert_max_traces(n=1)
     state = init(jax.random.key(4), CFG, SHAPE)
