@@ -142,13 +142,6 @@ def act_latency(cfg, options, rng, memory) -> float:
     return timeit(lambda: act(state.params, memory, obs, next(keys), 0.05), reps=50, warmup=3)
 
 
-def refresh_time(cfg, options, rng, memory, chunk_size: int) -> float:
-    """Seconds to re-encode every frame of a 10,000-pair memory."""
-    params = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(3)).params
-    refresh = jax.jit(learner.make_refresh(cfg, chunk_size), compiler_options=options)
-    return timeit(refresh, params, memory, reps=2, warmup=1)
-
-
 def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> tuple[float, float]:
     """(exact lax.top_k, lax.approx_max_k) seconds for ``queries`` queries over n keys."""
     q = jax.random.normal(jax.random.key(4), (queries, dim))
@@ -212,15 +205,17 @@ def bench_defaults(rng, memory, peak):
             cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
             row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
-    t_refresh = {}
-    for chunk in (256, 1024):
-        t_refresh[chunk] = refresh_time(ours, learner.compiler_options("refresh"), rng,
-                                        memory, chunk)
-        row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}", t_refresh[chunk], "s",
-            f"= {t_refresh[chunk] / t_ours:.1f} ours updates")
-    t_ynn = refresh_time(ours, None, rng, memory, 256)
-    row("refresh, chunk 256, xla=default (YNN) options", t_ynn, "s",
-        f"= {t_ynn / t_ours:.1f} ours updates")
+    eigen = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+    params = jax.jit(partial(learner.init, cfg=ours))(jax.random.key(3)).params
+    refresh = {(chunk, name): jax.jit(learner.make_refresh(ours, chunk), compiler_options=opt)
+               for chunk, name, opt in ((256, "sgrl", learner.compiler_options("refresh")),
+                                        (1024, "sgrl", learner.compiler_options("refresh")),
+                                        (256, "eigen-conv", eigen))}
+    times = interleaved({k: partial(f, params, memory) for k, f in refresh.items()}, reps=2)
+    for (chunk, name), t in times.items():
+        row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}, xla={name}", t, "s",
+            f"= {t / t_ours:.1f} ours updates")
+    t_refresh = {chunk: t for (chunk, name), t in times.items() if name == "sgrl"}
     return t_dqn, t_ours, achieved, min(t_refresh.values())
 
 

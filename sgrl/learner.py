@@ -45,13 +45,14 @@ sg = jax.lax.stop_gradient
 
 _COMPILER_OPTIONS = {
     # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
-    # default YNN kernels for the update (weight gradients) and for the large-batch
-    # refresh; YNN's are best for batch-1 acting. 512-bit vectors help the update's
-    # fused elementwise loops (pools, ReLU masks). No fast-math: masked pairs are −inf.
+    # default YNN kernels for the update (weight gradients); YNN's are best for batch-1
+    # acting and, since mimalloc (session 4), for the large-batch refresh too.
+    # 512-bit vectors help the update's fused elementwise loops (pools, ReLU masks).
+    # No fast-math: masked pairs are −inf.
     "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
                "xla_cpu_prefer_vector_width": 512},
     "act": {},
-    "refresh": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    "refresh": {},
 }
 
 
