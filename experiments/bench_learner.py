@@ -72,8 +72,8 @@ def make_memory(rng, cfg) -> subgoals.Memory:
     return mem.replace(cache=jnp.asarray(rng.random((N_PAIRS + 1, cfg.hidden), np.float32)))
 
 
-def update_step(cfg, options, rng, memory, seeds: int = 0):
-    """A callable running one jitted update (``seeds`` > 0: vmapped over that many)."""
+def update_program(cfg, rng, memory, seeds: int = 0):
+    """(update fn, state, batch, memory) of one seed, or vmapped over ``seeds`` > 0."""
     if seeds:
         state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
             jax.random.split(jax.random.key(0), seeds))
@@ -83,6 +83,12 @@ def update_step(cfg, options, rng, memory, seeds: int = 0):
     else:
         state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0))
         fn, batch = learner.make_update(cfg), make_batch(rng)
+    return fn, state, batch, memory
+
+
+def update_step(cfg, options, rng, memory, seeds: int = 0):
+    """A callable running one jitted update (``seeds`` > 0: vmapped over that many)."""
+    fn, state, batch, memory = update_program(cfg, rng, memory, seeds)
     update = jax.jit(fn, donate_argnums=0, compiler_options=options)
     box = [state]
 
@@ -219,22 +225,15 @@ def bench_defaults(rng, memory, peak):
     return t_dqn, t_ours, achieved, min(t_refresh.values())
 
 
-def bytes_per_seed_update(cfg, options, rng, memory, seeds: int) -> tuple[float, float]:
+def bytes_per_seed_update(cfg, options, rng, memory,
+                          seeds: int) -> tuple[float, float, float]:
     """XLA's cost analysis of the update: (bytes accessed, temp bytes) per seed, and
     the seconds its trace and compile took.
 
     ``seeds`` = 0 is the single-seed program; otherwise the vmapped one, divided
     by the seed count. Compiles only; nothing is run.
     """
-    if seeds:
-        state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
-            jax.random.split(jax.random.key(0), seeds))
-        memory = subgoals.broadcast_seeds(memory, seeds)
-        fn = jax.vmap(learner.make_update(cfg), (0, 0, subgoals.seed_axes(memory)))
-        batch = make_batch(rng, (seeds,))
-    else:
-        state = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0))
-        fn, batch = learner.make_update(cfg), make_batch(rng)
+    fn, state, batch, memory = update_program(cfg, rng, memory, seeds)
     start = time.perf_counter()
     compiled = jax.jit(fn, compiler_options=options).lower(state, batch, memory).compile()
     seconds = time.perf_counter() - start

@@ -113,7 +113,7 @@ class LearnerConfig:
     """How ``jax.vmap(update)`` runs: "loop" (the whole update once per seed, unrolled
     in one program: ``networks.per_seed``) or "batched" (vmap traced through the
     update, convolutions per seed as ``encoder_impl`` says). Same numbers; "loop"
-    moves 2.5× fewer bytes per seed on CPU (docs/method.md)."""
+    moves 2.4× fewer bytes per seed on CPU (docs/method.md)."""
 
 
 class Batch(NamedTuple):
