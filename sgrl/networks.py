@@ -218,7 +218,13 @@ def _max_pool_1d(x: jax.Array, axis: int) -> jax.Array:
 
 def _max_pool_1d_fwd(x, axis):
     views = _pool_views(x, axis)
-    y = jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
+    # A reduce-window, not max(views): XLA never duplicates a reduce-window into its
+    # consumers, while it re-fused the three-slice max of a 52 MB conv output into the
+    # weight gradient's transposes, recomputing the pool in their cache-hostile order
+    # (the dqn update: 5.9 → 7.7 updates/s, docs/method.md).
+    window = tuple(POOL_WINDOW if a == axis else 1 for a in range(x.ndim))
+    strides = tuple(POOL_STRIDE if a == axis else 1 for a in range(x.ndim))
+    y = lax.reduce_window(x, jnp.array(-jnp.inf, x.dtype), lax.max, window, strides, "VALID")
     # Which tap won (first on ties, like XLA's select-and-scatter): an int8 residual
     # instead of keeping the input alive.
     arg = jnp.where(views[0] == y, 0, jnp.where(views[1] == y, 1, 2)).astype(jnp.int8)
