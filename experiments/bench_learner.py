@@ -211,12 +211,11 @@ def bench_defaults(rng, memory, peak):
             cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
             row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
-    eigen = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
     params = jax.jit(partial(learner.init, cfg=ours))(jax.random.key(3)).params
     refresh = {(chunk, name): jax.jit(learner.make_refresh(ours, chunk), compiler_options=opt)
                for chunk, name, opt in ((256, "sgrl", learner.compiler_options("refresh")),
                                         (1024, "sgrl", learner.compiler_options("refresh")),
-                                        (256, "eigen-conv", eigen))}
+                                        (256, "default (YNN)", None))}
     times = interleaved({k: partial(f, params, memory) for k, f in refresh.items()}, reps=2)
     for (chunk, name), t in times.items():
         row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}, xla={name}", t, "s",

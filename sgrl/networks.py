@@ -28,6 +28,7 @@ from functools import partial
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 POOL_WINDOW = 3
@@ -165,6 +166,42 @@ def _seed_conv_bwd(res, dy):
 seed_conv.defvjp(lambda x, k: (_conv_fwd(x, k), (x, k)), _seed_conv_bwd)
 
 
+def space_to_depth(x: jax.Array) -> jax.Array:
+    """f32[B, H, W, C] → f32[B, H/2, W/2, 4C], channels ordered (row parity, column parity, c)."""
+    b, h, w, c = x.shape
+    return x.reshape(b, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(
+        b, h // 2, w // 2, 4 * c)
+
+
+def s2d_kernel(kernel: jax.Array) -> jax.Array:
+    """The k×k SAME kernel of a one-channel conv, as a kernel on the space-to-depth grid.
+
+    Args:
+      kernel: f32[k, k, 1, F], k odd.
+
+    Returns:
+      f32[m, m, 4, 4F] with m = 2⌈(k−1)/4⌉ + 1, inputs ordered (sh, sw), outputs
+      (oh, ow, f), such that ``_lax_conv(space_to_depth(x), s2d_kernel(kernel))``
+      holds ``_lax_conv(x, kernel)`` at [b, 2p + oh, 2q + ow, f] in [b, p, q, (oh, ow, f)].
+      Output (p, oh) reads input block p + a − a0 at parity sh, i.e. kernel tap
+      2(a − a0) + sh − oh + lo; taps outside [0, k) are zero.
+    """
+    k, f = kernel.shape[0], kernel.shape[-1]
+    lo = (k - 1) // 2
+    a0 = -(-lo // 2)
+    m = 2 * a0 + 1
+    a, sh, oh = np.meshgrid(np.arange(m), np.arange(2), np.arange(2), indexing="ij")
+    tap = 2 * (a - a0) + sh - oh + lo  # [m, 2, 2] over (a, sh, oh)
+    ok = (tap >= 0) & (tap < k)
+    tap = np.clip(tap, 0, k - 1)
+    # [a, b, sh, sw, oh, ow, f] = kernel[tap[a, sh, oh], tap[b, sw, ow], 0, f]
+    rows = tap[:, None, :, None, :, None]
+    cols = tap[None, :, None, :, None, :]
+    valid = ok[:, None, :, None, :, None] & ok[None, :, None, :, None, :]
+    g = jnp.where(valid[..., None], kernel[rows, cols, 0], 0)
+    return g.reshape(m, m, 4, 4 * f)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def patch_conv(x: jax.Array, kernel: jax.Array, kh: int, kw: int) -> jax.Array:
     """SAME stride-1 convolution as im2col + one matmul, with a matmul-only VJP.
@@ -205,48 +242,93 @@ def _patch_conv_bwd(kh, kw, res, dy):
 patch_conv.defvjp(_patch_conv_fwd, _patch_conv_bwd)
 
 
-def _pool_views(x: jax.Array, axis: int) -> list[jax.Array]:
+def _pool_views(x: jax.Array, axis: int, split: bool) -> list[jax.Array]:
+    """The three taps of each 3/2 window along ``axis``.
+
+    With ``split``, ``axis`` holds n blocks of two positions whose sub-index is the
+    major half of the channel axis (the space-to-depth layout of ``s2d_conv``):
+    window i covers (block i, sub 0), (block i, sub 1) and (block i+1, sub 0).
+    """
+    if split:
+        n, c = x.shape[axis], x.shape[-1] // 2
+        sub = lambda k, lo: lax.slice_in_dim(  # noqa: E731
+            lax.slice_in_dim(x, k * c, (k + 1) * c, axis=x.ndim - 1), lo, lo + n - 1, axis=axis)
+        return [sub(0, 0), sub(1, 0), sub(0, 1)]
     n_out = (x.shape[axis] - POOL_WINDOW) // POOL_STRIDE + 1
     limit = POOL_STRIDE * (n_out - 1) + 1
     return [lax.slice_in_dim(x, k, k + limit, POOL_STRIDE, axis) for k in range(POOL_WINDOW)]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _max_pool_1d(x: jax.Array, axis: int) -> jax.Array:
-    return _max_pool_1d_fwd(x, axis)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def _max_pool_1d(x: jax.Array, axis: int, split: bool = False, relu: bool = False) -> jax.Array:
+    """The 3/2 max-pool along one axis; with ``relu``, ReLU(pool(x)) in the same pass."""
+    return _max_pool_1d_fwd(x, axis, split, relu)[0]
 
 
-def _max_pool_1d_fwd(x, axis):
-    views = _pool_views(x, axis)
-    # A reduce-window, not max(views): XLA never duplicates a reduce-window into its
-    # consumers, while it re-fused the three-slice max of a 52 MB conv output into the
-    # weight gradient's transposes, recomputing the pool in their cache-hostile order
-    # (the dqn update: 5.9 → 7.7 updates/s, docs/method.md).
-    window = tuple(POOL_WINDOW if a == axis else 1 for a in range(x.ndim))
-    strides = tuple(POOL_STRIDE if a == axis else 1 for a in range(x.ndim))
-    y = lax.reduce_window(x, jnp.array(-jnp.inf, x.dtype), lax.max, window, strides, "VALID")
+def _max_pool_1d_fwd(x, axis, split, relu):
+    views = _pool_views(x, axis, split)
+    if split:
+        y = jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
+        y = jnp.maximum(y, 0) if relu else y
+    else:
+        # A reduce-window, not max(views): XLA never duplicates a reduce-window into
+        # its consumers, while it re-fused the three-slice max of a 52 MB conv output
+        # into the weight gradient's transposes, recomputing the pool in their
+        # cache-hostile order (the dqn update: 5.9 → 7.7 updates/s, docs/method.md).
+        window = tuple(POOL_WINDOW if a == axis else 1 for a in range(x.ndim))
+        strides = tuple(POOL_STRIDE if a == axis else 1 for a in range(x.ndim))
+        # Starting from 0 instead of −inf computes ReLU(max) in the same pass.
+        init = jnp.array(0 if relu else -jnp.inf, x.dtype)
+        y = lax.reduce_window(x, init, lax.max, window, strides, "VALID")
     # Which tap won (first on ties, like XLA's select-and-scatter): an int8 residual
-    # instead of keeping the input alive.
-    arg = jnp.where(views[0] == y, 0, jnp.where(views[1] == y, 1, 2)).astype(jnp.int8)
-    return y, (arg, x.shape[axis])
+    # instead of keeping the input alive. 3 = none: ReLU cut the window (y = 0 has
+    # zero gradient, as jax.nn.relu has at 0).
+    arg = jnp.where(views[0] == y, 0, jnp.where(views[1] == y, 1, 2))
+    arg = jnp.where(y > 0, arg, 3) if relu else arg
+    return y, (arg.astype(jnp.int8), x.shape[axis])
 
 
-def _max_pool_1d_bwd(axis, res, g):
+def _max_pool_1d_bwd(axis, split, relu, res, g):
     arg, n = res
     taps = [jnp.where(arg == k, g, 0).astype(g.dtype) for k in range(POOL_WINDOW)]
     pad = lambda x, lo, hi: lax.pad(  # noqa: E731
         x, jnp.zeros((), g.dtype), [(lo, hi, 0) if a == axis else (0, 0, 0)
                                     for a in range(g.ndim)])
     # Input 2i gets tap 0 of window i and tap 2 of window i−1; input 2i+1 gets tap 1
-    # of window i. Interleaving the two is one reshape, with no strided scatter.
+    # of window i. Interleaving the two is one reshape (or, split, one channel
+    # concatenate), with no strided scatter.
     even = pad(taps[0], 0, 1) + pad(taps[2], 1, 0)  # [.., n_out + 1, ..]
     odd = pad(taps[1], 0, 1)
+    if split:
+        return (jnp.concatenate([even, odd], axis=-1),)
     dx = jnp.stack([even, odd], axis=axis + 1)
     dx = dx.reshape(*g.shape[:axis], -1, *g.shape[axis + 1:])
     return (lax.slice_in_dim(dx, 0, n, axis=axis),)
 
 
 _max_pool_1d.defvjp(_max_pool_1d_fwd, _max_pool_1d_bwd)
+
+
+def pool_bias_relu(y: jax.Array, bias: jax.Array, split: bool = False) -> jax.Array:
+    """ReLU(max_pool(y) + bias) in two passes: the row pool with the bias added, then
+    the column pool as a reduce-window from 0 (the ReLU).
+
+    Args:
+      y: f32[B, H, W, F] conv output; with ``split``, the space-to-depth layout of
+        ``s2d_kernel``: f32[B, P, Q, 4F] holding y[b, 2p + oh, 2q + ow, f] at
+        [b, p, q, (oh, ow, f)]. The row pool then reads the parity halves of the
+        channels, and its output's column blocks and column parity are adjacent, so
+        the column pool is the ordinary one after a free reshape.
+      bias: f32[F].
+
+    Returns:
+      f32[B, (H−3)//2+1, (W−3)//2+1, F] (split: f32[B, P−1, Q−1, F]).
+    """
+    u = _max_pool_1d(y, 1, split)
+    if split:
+        b, p, q, c = u.shape
+        u = u.reshape(b, p, 2 * q, c // 2)
+    return _max_pool_1d(u + bias.astype(y.dtype), 2, False, True)
 
 
 def max_pool(x: jax.Array) -> jax.Array:
@@ -274,6 +356,12 @@ def _parse_impl(impl: str) -> tuple[str, str]:
     return conv, pool
 
 
+def _s2d_ok(x: jax.Array, k: int) -> bool:
+    """Whether a block's conv runs on the space-to-depth grid: one input channel, an
+    odd kernel, even frame sides."""
+    return x.shape[-1] == 1 and k % 2 == 1 and x.shape[1] % 2 == 0 and x.shape[2] % 2 == 0
+
+
 class ConvBlock(nn.Module):
     """conv (SAME, stride 1) → ReLU → max-pool 3×3/2, with a [kh, kw, C, F] kernel.
 
@@ -293,6 +381,11 @@ class ConvBlock(nn.Module):
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         conv, pool = _parse_impl(self.impl)
         kernel = kernel.astype(x.dtype)
+        if conv == "seed" and pool == "custom" and _s2d_ok(x, k):
+            # A one-channel input on the space-to-depth grid: a 3×3 conv with 4 input and
+            # 4F output channels, which XLA's CPU kernels run 2.4× faster than the 5×5 one
+            # with a single input channel (docs/method.md); the pool reads that layout.
+            return pool_bias_relu(seed_conv(space_to_depth(x), s2d_kernel(kernel)), bias, True)
         if conv == "lax":
             y = lax.conv_general_dilated(
                 x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -303,7 +396,7 @@ class ConvBlock(nn.Module):
         else:  # "patches_ad": the same im2col, differentiated by JAX
             y = conv_patches(x, k, k) @ kernel.reshape(k * k * c, self.features)
         if pool == "custom":
-            return nn.relu(max_pool(y) + bias.astype(y.dtype))
+            return pool_bias_relu(y, bias)
         return nn.max_pool(nn.relu(y + bias.astype(y.dtype)), (3, 3), (2, 2))
 
 

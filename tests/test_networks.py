@@ -59,6 +59,41 @@ def test_max_pool_ties_route_the_whole_gradient_once():
     assert float(grad.sum()) == 9.0  # 3×3 outputs, each sends 1 to exactly one input
 
 
+@pytest.mark.parametrize("k", [5, 3])
+def test_space_to_depth_conv_holds_the_plain_conv(k):
+    x = jax.random.normal(jax.random.key(4), (2, 12, 10, 1))
+    kernel = jax.random.normal(jax.random.key(5), (k, k, 1, 6))
+    z = networks._lax_conv(networks.space_to_depth(x), networks.s2d_kernel(kernel))
+    b, p, q, _ = z.shape  # [b, p, q, (oh, ow, f)] → [b, 2p + oh, 2q + ow, f]
+    y = z.reshape(b, p, q, 2, 2, 6).transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * p, 2 * q, 6)
+    chex.assert_trees_all_close(y, networks._lax_conv(x, kernel), atol=1e-5)
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_pool_bias_relu_equals_flax_and_its_gradient(split):
+    """ReLU(max_pool(y) + b), the ReLU folded into the column pool, on both layouts."""
+    y = jax.random.normal(jax.random.key(6), (2, 12, 10, 3)) - 1.0  # some windows all < −b
+    bias = jnp.array([-0.5, 0.0, 0.7])
+    ref = lambda y: nn.relu(nn.max_pool(y, (3, 3), (2, 2)) + bias)  # noqa: E731
+    if split:  # the same y in the space-to-depth layout, channels (oh, ow, f)
+        z = y.reshape(2, 6, 2, 5, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(2, 6, 5, 12)
+        unsplit = lambda z: z.reshape(2, 6, 5, 2, 2, 3).transpose(  # noqa: E731
+            0, 1, 3, 2, 4, 5).reshape(2, 12, 10, 3)
+        f = lambda zz: networks.pool_bias_relu(zz, bias, True)  # noqa: E731
+        chex.assert_trees_all_close(f(z), ref(unsplit(z)))
+        cot = jax.random.normal(jax.random.key(7), ref(y).shape)
+        g = jax.grad(lambda zz: jnp.sum(f(zz) * cot))(z)
+        g_ref = jax.grad(lambda zz: jnp.sum(ref(unsplit(zz)) * cot))(z)
+    else:
+        f = lambda yy: networks.pool_bias_relu(yy, bias)  # noqa: E731
+        chex.assert_trees_all_close(f(y), ref(y))
+        cot = jax.random.normal(jax.random.key(7), ref(y).shape)
+        g = jax.grad(lambda yy: jnp.sum(f(yy) * cot))(y)
+        g_ref = jax.grad(lambda yy: jnp.sum(ref(yy) * cot))(y)
+    assert float(jnp.mean(ref(y) == 0)) > 0.1  # the ReLU cut some windows
+    chex.assert_trees_all_close(g, g_ref)
+
+
 def test_conv_patches_ordering_matches_kernel_layout():
     x = jax.random.normal(jax.random.key(4), (1, 6, 5, 3))
     kernel = jax.random.normal(jax.random.key(5), (2, 2, 3, 4))
