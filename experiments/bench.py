@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of sgrl in one run, so that ratios compare like with like.
 
-Usage: python -m experiments.bench [learner|env|scale ...]   (default: all)
+Usage: python -m experiments.bench [learner|layers|env|scale ...]   (default: all)
 """
 
 import importlib
@@ -9,6 +9,7 @@ import sys
 SUITES = {
     "env": "experiments.bench_env",
     "learner": "experiments.bench_learner",
+    "layers": "experiments.bench_layers",
     "scale": "experiments.bench_scale",
 }
 

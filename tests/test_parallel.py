@@ -26,8 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
 # The guidance reward is a cosine between consecutive states' φ difference and g; for
 # nearly equal frames it amplifies rounding, so its epoch mean (and the TPG loss that
-# uses it) agrees to a few percent, the rest to 1e-3.
-LOOSE = {"guidance_mean": 5e-2, "tpg_loss": 5e-2}
+# uses it) agrees to a few percent, the rest to 1e-3. The total loss is td + tpg, so it
+# carries the TPG loss's deviation (1.2e-3 measured once the first layer ran on the
+# space-to-depth grid, session 5).
+LOOSE = {"guidance_mean": 5e-2, "tpg_loss": 5e-2, "loss": 5e-3}
 
 # Trains in this process and prints, as JSON, how the returned parameters are sharded.
 TRAIN_AND_REPORT = """
@@ -73,15 +75,19 @@ def det(run: Path, seeds=None) -> list[dict]:
 
 
 def assert_same_run(a: list[dict], b: list[dict]) -> None:
+    """Every field equal (floats to LOOSE or 1e-3); a failure lists every mismatch."""
     assert len(a) == len(b) and a
+    bad = []
     for x, y in zip(a, b, strict=True):
         assert x.keys() == y.keys()
         for key in x:
             if isinstance(x[key], float):
-                assert x[key] == pytest.approx(y[key], rel=LOOSE.get(key, 1e-3), abs=1e-4), \
-                    (x["seed"], x["epoch"], key)
+                same = x[key] == pytest.approx(y[key], rel=LOOSE.get(key, 1e-3), abs=1e-4)
             else:
-                assert x[key] == y[key], (x["seed"], x["epoch"], key)
+                same = x[key] == y[key]
+            if not same:
+                bad.append((x["seed"], x["epoch"], key, x[key], y[key]))
+    assert not bad, bad
 
 
 @pytest.fixture(scope="module")

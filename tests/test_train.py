@@ -84,17 +84,22 @@ def test_smoke_run_writes_every_output(agent, reference, tmp_path, expert_file):
 
 def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference, tmp_path,
                                                                        expert_file):
-    """Two SIGKILLs at random moments (one mid-epoch, one anywhere), then a resume."""
+    """Two SIGKILLs at random moments within an epoch (the first after epoch 0's
+    checkpoint, the second after epoch 1's, each up to 1 s later), then a resume.
+
+    The kills are placed after a checkpoint, not at a random time since the start: a
+    faster update (session 5) let the whole run finish inside the old 0.5–6 s window.
+    """
     run = tmp_path / "killed"
     args = smoke(run, expert_file, "--seeds", "2", "--epochs", "3")
     rng = np.random.default_rng(7)
-    for wait_for in ("checkpoints/24", None):
+    for wait_for in ("checkpoints/24", "checkpoints/48"):
         proc = exp(args)
         deadline = time.time() + 300
-        marker = run / wait_for if wait_for else None
-        while marker is not None and time.time() < deadline and not marker.exists():
-            time.sleep(0.2)
-        time.sleep(rng.uniform(0.5, 6.0))
+        marker = run / wait_for
+        while time.time() < deadline and not marker.exists():
+            time.sleep(0.05)
+        time.sleep(rng.uniform(0.0, 1.0))
         os.killpg(proc.pid, signal.SIGKILL)  # the engines die with it, as on a dead machine
         proc.communicate(timeout=60)
         assert proc.returncode == -signal.SIGKILL
