@@ -309,9 +309,14 @@ def _max_pool_1d_bwd(axis, split, relu, res, g):
 _max_pool_1d.defvjp(_max_pool_1d_fwd, _max_pool_1d_bwd)
 
 
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
 def pool_bias_relu(y: jax.Array, bias: jax.Array, split: bool = False) -> jax.Array:
-    """ReLU(max_pool(y) + bias) in two passes: the row pool with the bias added, then
-    the column pool as a reduce-window from 0 (the ReLU).
+    """ReLU(max_pool(y) + bias).
+
+    Undifferentiated (the refresh, acting, the target network) it is one fused pass
+    over y, a max over the nine taps. Differentiated it is two: the row pool with the
+    bias added, then the column pool as a reduce-window from 0 (the ReLU), each with
+    its int8 residual (``_max_pool_1d``).
 
     Args:
       y: f32[B, H, W, F] conv output; with ``split``, the space-to-depth layout of
@@ -324,11 +329,31 @@ def pool_bias_relu(y: jax.Array, bias: jax.Array, split: bool = False) -> jax.Ar
     Returns:
       f32[B, (H−3)//2+1, (W−3)//2+1, F] (split: f32[B, P−1, Q−1, F]).
     """
-    u = _max_pool_1d(y, 1, split)
-    if split:
-        b, p, q, c = u.shape
-        u = u.reshape(b, p, 2 * q, c // 2)
+    def taps_max(x, axis, split):
+        views = _pool_views(x, axis, split)
+        return jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
+    return jnp.maximum(taps_max(_cols(taps_max(y, 1, split), split) + bias.astype(y.dtype),
+                                2, False), 0)
+
+
+def _cols(u: jax.Array, split: bool) -> jax.Array:
+    """The row pool's output with column blocks and parities merged (split), else u."""
+    if not split:
+        return u
+    b, p, q, c = u.shape
+    return u.reshape(b, p, 2 * q, c // 2)
+
+
+def _two_pass(y, bias, split):
+    u = _cols(_max_pool_1d(y, 1, split), split)
     return _max_pool_1d(u + bias.astype(y.dtype), 2, False, True)
+
+
+def _pool_bias_relu_fwd(y, bias, split):
+    return jax.vjp(partial(_two_pass, split=split), y, bias)  # the vjp is a pytree
+
+
+pool_bias_relu.defvjp(_pool_bias_relu_fwd, lambda split, vjp, g: vjp(g))
 
 
 def max_pool(x: jax.Array) -> jax.Array:
