@@ -11,7 +11,9 @@ Three formulations of the same function share one parameter layout:
   forward, input gradient and weight gradient each run once per seed under
   ``jax.vmap`` (``jax.custom_batching.custom_vmap``), instead of becoming a
   grouped convolution, which XLA's CPU backend runs about 2× slower than the
-  same convolutions in turn; and the separable 3×3/2 max-pool with a custom VJP.
+  same convolutions in turn; the one-channel first layer as a 3×3 convolution on
+  the 2×2 space-to-depth grid (``s2d_kernel``); and the separable 3×3/2 max-pool
+  with a custom VJP, bias and ReLU folded in (``pool_bias_relu``).
 * ``impl="patches"``: im2col of shifted slices + one matmul per convolution
   (``patch_conv``), so the seed axis becomes a batch dimension of a
   ``dot_general``; correct and cleanly partitionable, but memory-bound on CPU.
@@ -430,9 +432,11 @@ class Encoder(nn.Module):
 
     Attributes:
       hidden: H, the width of the dense layer (64 in the paper).
-      impl: "patches" (matmul formulation, fast under seed-vmap), "conv"
-        (lax.conv + nn.max_pool, the reference), or "<conv>+<pool>" with conv in
-        {patches, patches_ad, lax} and pool in {custom, flax}.
+      impl: "seed" (default: XLA's convolutions, once per seed under vmap, the
+        one-channel first layer on the space-to-depth grid when the frame sides are
+        even), "patches" (matmul formulation), "conv" (lax.conv + nn.max_pool, the
+        reference), or "<conv>+<pool>" with conv in {seed, patches, patches_ad, lax}
+        and pool in {custom, flax}.
       dtype: compute dtype of the convolutions (parameters stay f32).
     """
 
