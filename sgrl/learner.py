@@ -210,7 +210,9 @@ def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: Lea
     enc, head, tp, hp = encoder(cfg), _head(cfg), state.target_params, state.hparams
     extract = jax.vmap(partial(subgoals.extract, k=cfg.top_k, eps=cfg.eps), (None, 0, None))
     phi_t = enc.apply(params["encoder"], batch.obs)  # [B, H]
-    phi_tp1 = sg(enc.apply(params["encoder"], batch.obs_tp1))  # TPG direction only
+    # TPG direction only. The parameters, not the output, are held constant, so the
+    # forward runs undifferentiated (the one-pass pool, no VJP residuals).
+    phi_tp1 = enc.apply(sg(params["encoder"]), batch.obs_tp1)
     phi_tpn = sg(enc.apply(tp["encoder"], batch.obs_tpn))  # target network
     # TPG → extractor only: φ(s_t) is a constant for the extractor.
     g_t, aux = extract(params["extractor"], sg(phi_t), memory)  # [B, V]
