@@ -248,7 +248,7 @@ def _pool_views(x: jax.Array, axis: int, split: bool) -> list[jax.Array]:
     """The three taps of each 3/2 window along ``axis``.
 
     With ``split``, ``axis`` holds n blocks of two positions whose sub-index is the
-    major half of the channel axis (the space-to-depth layout of ``s2d_conv``):
+    major half of the channel axis (the space-to-depth layout that ``s2d_kernel`` convolves into):
     window i covers (block i, sub 0), (block i, sub 1) and (block i+1, sub 0).
     """
     if split:
