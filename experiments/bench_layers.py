@@ -15,10 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import networks
-
-EIGEN = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
-         "xla_cpu_prefer_vector_width": 512}
+from sgrl import learner, networks
 
 
 def median_ms(f, *args, reps: int = 9) -> float:
@@ -51,7 +48,8 @@ def main() -> None:
                           ("forward, s2d 3×3×4→128", s2d, (x, kernel)),
                           ("weight gradient, plain", dw(conv), (x, dy, kernel)),
                           ("weight gradient, s2d", dw(s2d), (x, dz, kernel))):
-        ms = [median_ms(jax.jit(f, compiler_options=o), *args) for o in (EIGEN, {})]
+        ms = [median_ms(jax.jit(f, compiler_options=o), *args)
+              for o in (learner.compiler_options("update"), {})]
         print(f"| {name} | {ms[0]:.2f} | {ms[1]:.2f} |", flush=True)
 
 

@@ -46,9 +46,10 @@ sg = jax.lax.stop_gradient
 _COMPILER_OPTIONS = {
     # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
     # default YNN kernels for the update (weight gradients) and, since the first layer
-    # runs on the space-to-depth grid (session 5), for the large-batch refresh (3.7 s
-    # vs 5.8 s); YNN's are best for batch-1 acting. 512-bit vectors help the update's
-    # fused elementwise loops (pools, ReLU masks). No fast-math: masked pairs are −inf.
+    # runs on the space-to-depth grid (session 5), for the large-batch refresh (3.84 s
+    # vs 6.21 s, results/bench_learner_session5.md); YNN's are best for batch-1 acting.
+    # 512-bit vectors help the update's fused elementwise loops (pools, ReLU masks).
+    # No fast-math: masked pairs are −inf.
     "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
                "xla_cpu_prefer_vector_width": 512},
     "act": {},

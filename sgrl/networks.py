@@ -261,6 +261,12 @@ def _pool_views(x: jax.Array, axis: int, split: bool) -> list[jax.Array]:
     return [lax.slice_in_dim(x, k, k + limit, POOL_STRIDE, axis) for k in range(POOL_WINDOW)]
 
 
+def _taps_max(x: jax.Array, axis: int, split: bool) -> jax.Array:
+    """max over the three taps of each window (``_pool_views``), as one fusible loop."""
+    views = _pool_views(x, axis, split)
+    return jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
 def _max_pool_1d(x: jax.Array, axis: int, split: bool = False, relu: bool = False) -> jax.Array:
     """The 3/2 max-pool along one axis; with ``relu``, ReLU(pool(x)) in the same pass."""
@@ -270,13 +276,13 @@ def _max_pool_1d(x: jax.Array, axis: int, split: bool = False, relu: bool = Fals
 def _max_pool_1d_fwd(x, axis, split, relu):
     views = _pool_views(x, axis, split)
     if split:
-        y = jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
+        y = _taps_max(x, axis, split)
         y = jnp.maximum(y, 0) if relu else y
     else:
         # A reduce-window, not max(views): XLA never duplicates a reduce-window into
         # its consumers, while it re-fused the three-slice max of a 52 MB conv output
         # into the weight gradient's transposes, recomputing the pool in their
-        # cache-hostile order (the dqn update: 5.9 → 7.7 updates/s, docs/method.md).
+        # cache-hostile order (the dqn update: 5.86 → 7.72 updates/s in an interleaved A/B, README).
         window = tuple(POOL_WINDOW if a == axis else 1 for a in range(x.ndim))
         strides = tuple(POOL_STRIDE if a == axis else 1 for a in range(x.ndim))
         # Starting from 0 instead of −inf computes ReLU(max) in the same pass.
@@ -331,11 +337,8 @@ def pool_bias_relu(y: jax.Array, bias: jax.Array, split: bool = False) -> jax.Ar
     Returns:
       f32[B, (H−3)//2+1, (W−3)//2+1, F] (split: f32[B, P−1, Q−1, F]).
     """
-    def taps_max(x, axis, split):
-        views = _pool_views(x, axis, split)
-        return jnp.maximum(jnp.maximum(views[0], views[1]), views[2])
-    return jnp.maximum(taps_max(_cols(taps_max(y, 1, split), split) + bias.astype(y.dtype),
-                                2, False), 0)
+    u = _cols(_taps_max(y, 1, split), split) + bias.astype(y.dtype)
+    return jnp.maximum(_taps_max(u, 2, False), 0)
 
 
 def _cols(u: jax.Array, split: bool) -> jax.Array:
@@ -410,8 +413,9 @@ class ConvBlock(nn.Module):
         kernel = kernel.astype(x.dtype)
         if conv == "seed" and pool == "custom" and _s2d_ok(x, k):
             # A one-channel input on the space-to-depth grid: a 3×3 conv with 4 input and
-            # 4F output channels, which XLA's CPU kernels run 2.4× faster than the 5×5 one
-            # with a single input channel (docs/method.md); the pool reads that layout.
+            # 4F output channels, which XLA's CPU kernels run 2.2× faster than the 5×5 one
+            # with a single input channel (experiments.bench_layers); the pool reads that
+            # layout.
             return pool_bias_relu(seed_conv(space_to_depth(x), s2d_kernel(kernel)), bias, True)
         if conv == "lax":
             y = lax.conv_general_dilated(

@@ -75,21 +75,18 @@ def test_pool_bias_relu_equals_flax_and_its_gradient(split):
     y = jax.random.normal(jax.random.key(6), (2, 12, 10, 3)) - 1.0  # some windows all < −b
     bias = jnp.array([-0.5, 0.0, 0.7])
     ref = lambda y: nn.relu(nn.max_pool(y, (3, 3), (2, 2)) + bias)  # noqa: E731
-    if split:  # the same y in the space-to-depth layout, channels (oh, ow, f)
-        z = y.reshape(2, 6, 2, 5, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(2, 6, 5, 12)
-        unsplit = lambda z: z.reshape(2, 6, 5, 2, 2, 3).transpose(  # noqa: E731
-            0, 1, 3, 2, 4, 5).reshape(2, 12, 10, 3)
-        f = lambda zz: networks.pool_bias_relu(zz, bias, True)  # noqa: E731
-        chex.assert_trees_all_close(f(z), ref(unsplit(z)))
-        cot = jax.random.normal(jax.random.key(7), ref(y).shape)
-        g = jax.grad(lambda zz: jnp.sum(f(zz) * cot))(z)
-        g_ref = jax.grad(lambda zz: jnp.sum(ref(unsplit(zz)) * cot))(z)
-    else:
-        f = lambda yy: networks.pool_bias_relu(yy, bias)  # noqa: E731
-        chex.assert_trees_all_close(f(y), ref(y))
-        cot = jax.random.normal(jax.random.key(7), ref(y).shape)
-        g = jax.grad(lambda yy: jnp.sum(f(yy) * cot))(y)
-        g_ref = jax.grad(lambda yy: jnp.sum(ref(yy) * cot))(y)
+
+    def unsplit(z):  # the space-to-depth layout, channels (oh, ow, f), back to [B, H, W, F]
+        if not split:
+            return z
+        return z.reshape(2, 6, 5, 2, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(2, 12, 10, 3)
+    z = y.reshape(2, 6, 2, 5, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(2, 6, 5, 12) if split else y
+    f = lambda z: networks.pool_bias_relu(z, bias, split)  # noqa: E731
+    chex.assert_trees_all_close(unsplit(z), y)
+    chex.assert_trees_all_close(f(z), ref(y))
+    cot = jax.random.normal(jax.random.key(7), ref(y).shape)
+    g = jax.grad(lambda z: jnp.sum(f(z) * cot))(z)
+    g_ref = jax.grad(lambda z: jnp.sum(ref(unsplit(z)) * cot))(z)
     assert float(jnp.mean(ref(y) == 0)) > 0.1  # the ReLU cut some windows
     chex.assert_trees_all_close(g, g_ref)
 
