@@ -23,7 +23,11 @@ RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
 .PHONY: install test test-fast bench exp expert paper report lint clean
 
-install: $(STAMP)
+# oneDNN's convolutions for the encoder (sgrl/onednn.py); where they cannot be built
+# (no g++, not Linux x86-64) the build says why and sgrl uses XLA's convolutions.
+NATIVE := sgrl/_native/libsgrl_onednn.so
+
+install: $(STAMP) $(NATIVE)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,38 +35,41 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
-test: $(STAMP)
+$(NATIVE): sgrl/_native/onednn_conv.cc $(STAMP)
+	$(PY) -m sgrl.onednn build --optional
+
+test: $(STAMP) $(NATIVE)
 	$(RUNPY) -m pytest -q -ra $(ARGS)
 
-test-fast: $(STAMP)
+test-fast: $(STAMP) $(NATIVE)
 	$(RUNPY) -m pytest -q -ra -m "not slow" $(ARGS)
 
-bench: $(STAMP)
+bench: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.bench $(ARGS)
 
 # Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN.
-exp: $(STAMP) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
+exp: $(STAMP) $(NATIVE) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
 	$(RUNPY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
 	  --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) \
 	  --run-dir $(RUN_DIR) $(ARGS)
 
 # Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
-expert: $(STAMP)
+expert: $(STAMP) $(NATIVE)
 	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
 
-$(EXPERT_FILE): | $(STAMP)
+$(EXPERT_FILE): | $(STAMP) $(NATIVE)
 	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
 
 # The paper's comparison (agents x TASK, or TASK=all), resumable; then its tables and plots.
-paper: $(STAMP)
+paper: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) \
 	  --preset $(PRESET) $(ARGS)
 
-report: $(STAMP)
+report: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.report $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache $(NATIVE)

@@ -105,11 +105,19 @@ class LearnerConfig:
     """Huber δ of the TD loss; None gives the squared loss."""
     eps: float = subgoals.EPS
     """Norms below this count as zero (g = 0, cos = 0)."""
-    encoder_impl: str = "seed"
-    """Encoder formulation in update (see ``sgrl.networks.Encoder``): "seed" (one XLA
-    convolution per seed under vmap), "patches" (im2col matmuls) or "conv" (reference)."""
+    encoder_impl: str = "auto"
+    """Encoder formulation in update (see ``sgrl.networks.Encoder``): "auto" ("onednn"
+    where ``sgrl.onednn.available()``, else "seed"), "onednn" (oneDNN convolutions
+    through XLA's FFI), "seed" (one XLA convolution per seed under vmap), "patches"
+    (im2col matmuls) or "conv" (reference)."""
     act_impl: str = "seed"
-    """Encoder formulation in act and refresh."""
+    """Encoder formulation in act (batch 1: XLA's default YNN convolutions beat
+    oneDNN's there). The memory refresh, a large batch, uses ``encoder_impl``."""
+    refresh_math: str = "auto"
+    """Products of the memory refresh's convolutions: "fp32", "bf16" (oneDNN only:
+    bf16 products, f32 accumulation, ~3e-3 relative error in φ) or "auto" (bf16 where
+    the refresh runs on oneDNN). The cache is a snapshot that is already stale between
+    refreshes; bf16 makes the refresh fit the 20-update budget (docs/method.md)."""
     seed_vmap: str = "loop"
     """How ``jax.vmap(update)`` runs: "loop" (the whole update once per seed, unrolled
     in one program: ``networks.per_seed``) or "batched" (vmap traced through the
@@ -145,9 +153,17 @@ class TrainState:
     hparams: dict  # traced per-seed scalars: gamma, beta, target_period, tpg_weight
 
 
-def encoder(cfg: LearnerConfig, impl: str | None = None) -> Encoder:
-    """The φ module of ``cfg`` (``impl`` overrides ``cfg.encoder_impl``)."""
-    return Encoder(hidden=cfg.hidden, impl=impl or cfg.encoder_impl)
+def encoder(cfg: LearnerConfig, impl: str | None = None, conv_math: str = "fp32") -> Encoder:
+    """The φ module of ``cfg`` (``impl`` overrides ``cfg.encoder_impl``; "auto" resolved)."""
+    return Encoder(hidden=cfg.hidden, impl=networks.resolve_impl(impl or cfg.encoder_impl),
+                   conv_math=conv_math)
+
+
+def refresh_math(cfg: LearnerConfig) -> str:
+    """``cfg.refresh_math`` with "auto" resolved: bf16 where the refresh runs on oneDNN."""
+    if cfg.refresh_math != "auto":
+        return cfg.refresh_math
+    return "bf16" if networks.resolve_impl(cfg.encoder_impl) == "onednn" else "fp32"
 
 
 def _head(cfg: LearnerConfig):
@@ -322,9 +338,14 @@ def make_act(cfg: LearnerConfig):
     return act
 
 
-def make_refresh(cfg: LearnerConfig, chunk_size: int = 256):
-    """Returns ``refresh(params, memory) -> memory`` re-encoding the cache with params' φ."""
-    enc = encoder(cfg, cfg.act_impl)
+REFRESH_CHUNK = 512
+"""Frames per refresh chunk: 512 beat 256 and 1024 with oneDNN (docs/method.md)."""
+
+
+def make_refresh(cfg: LearnerConfig, chunk_size: int = REFRESH_CHUNK):
+    """Returns ``refresh(params, memory) -> memory`` re-encoding the cache with params' φ
+    (convolution products as ``refresh_math(cfg)`` says)."""
+    enc = encoder(cfg, cfg.encoder_impl, refresh_math(cfg))
     return partial(_refresh, enc=enc, chunk_size=chunk_size)
 
 

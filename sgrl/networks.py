@@ -5,9 +5,12 @@ conv32 3×3 → pool → conv64 2×2 → pool → dense H, ReLU after each). Con
 use SAME padding and pools VALID padding (flax's defaults), so an 80×80 frame
 becomes 39×39 → 19×19 → 9×9×64 before the dense layer.
 
-Three formulations of the same function share one parameter layout:
+Four formulations of the same function share one parameter layout
+(``impl="auto"``, the default, is "onednn" where its library is built, else "seed"):
 
-* ``impl="seed"`` (default): XLA's own convolutions (``seed_conv``), whose
+* ``impl="onednn"``: oneDNN's convolutions as XLA FFI calls (``dnn_conv``,
+  ``sgrl.onednn``), once per seed under vmap like "seed", with the same pool.
+* ``impl="seed"``: XLA's own convolutions (``seed_conv``), whose
   forward, input gradient and weight gradient each run once per seed under
   ``jax.vmap`` (``jax.custom_batching.custom_vmap``), instead of becoming a
   grouped convolution, which XLA's CPU backend runs about 2× slower than the
@@ -32,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from sgrl import onednn
 
 POOL_WINDOW = 3
 POOL_STRIDE = 2
@@ -136,20 +141,29 @@ def _is_key(x) -> bool:
     return dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key)
 
 
-_conv_fwd = per_seed(_lax_conv, fold=True)
-_conv_dx = per_seed(  # (dy, kernel, x) → dx
-    lambda dy, k, x: jax.vjp(lambda x: _lax_conv(x, k), x)[1](dy)[0], fold=True)
-_conv_dw = per_seed(  # (x, dy, kernel) → dkernel
-    lambda x, dy, k: jax.vjp(lambda k: _lax_conv(x, k), k)[1](dy)[0], fold=False)
+def _make_seed_conv(fwd, dx, dw, doc: str):
+    """A SAME stride-1 convolution with a custom VJP, each of whose three parts
+    (``fwd(x, k)``, ``dx(dy, k)``, ``dw(x, dy, k)``) runs once per seed under
+    ``jax.vmap`` (``per_seed``), so a vmap over per-seed (x, kernel) never
+    becomes a grouped convolution."""
+    fwd, dx, dw = per_seed(fwd, fold=True), per_seed(dx, fold=True), per_seed(dw)
+
+    @jax.custom_vjp
+    def conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
+        return fwd(x, kernel)
+
+    conv.defvjp(lambda x, k: (fwd(x, k), (x, k)),
+                lambda res, dy: (dx(dy, res[1]), dw(res[0], dy, res[1])))
+    conv.__doc__ = doc
+    return conv
 
 
-@jax.custom_vjp
-def seed_conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """SAME stride-1 ``lax`` convolution whose seed-vmap runs one convolution per seed.
+def _lax_conv_dx(dy, kernel):
+    x = jax.ShapeDtypeStruct((*dy.shape[:3], kernel.shape[2]), dy.dtype)
+    return jax.linear_transpose(lambda x: _lax_conv(x, kernel), x)(dy)[0]
 
-    Forward, input gradient and weight gradient are each a plain convolution
-    (XLA's CPU convolution kernels), so ``jax.vmap`` over per-seed (x, kernel)
-    never produces a grouped convolution.
+
+_ARGS_DOC = """
 
     Args:
       x: f32[B, H, W, C]; kernel: f32[kh, kw, C, F].
@@ -157,15 +171,32 @@ def seed_conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
     Returns:
       f32[B, H, W, F] (no bias).
     """
-    return _conv_fwd(x, kernel)
 
+seed_conv = _make_seed_conv(
+    _lax_conv, _lax_conv_dx, lambda x, dy, k: jax.vjp(lambda k: _lax_conv(x, k), k)[1](dy)[0],
+    """SAME stride-1 ``lax`` convolution whose seed-vmap runs one convolution per seed.
 
-def _seed_conv_bwd(res, dy):
-    x, kernel = res
-    return _conv_dx(dy, kernel, x), _conv_dw(x, dy, kernel)
+    Forward, input gradient and weight gradient are each a plain convolution
+    (XLA's CPU convolution kernels)."""
+    + _ARGS_DOC)
 
+dnn_conv = _make_seed_conv(
+    onednn.conv, onednn.conv_input_grad,
+    lambda x, dy, k: onednn.conv_kernel_grad(x, dy, k.shape),
+    """SAME stride-1 convolution by oneDNN (``sgrl.onednn``), one call per seed under vmap.
 
-seed_conv.defvjp(lambda x, k: (_conv_fwd(x, k), (x, k)), _seed_conv_bwd)
+    Forward, input gradient and weight gradient are each one oneDNN primitive on
+    the NHWC/HWIO buffers, with no transposes around them."""
+    + _ARGS_DOC)
+
+dnn_conv_bf16 = _make_seed_conv(
+    partial(onednn.conv, bf16_math=True), partial(onednn.conv_input_grad, bf16_math=True),
+    lambda x, dy, k: onednn.conv_kernel_grad(x, dy, k.shape, bf16_math=True),
+    """``dnn_conv`` with bf16 products and f32 accumulation (oneDNN's bf16 fpmath
+    mode: AMX where the CPU has it); f32 in, f32 out, ~3e-3 relative error."""
+    + _ARGS_DOC)
+
+CONV_MATHS = ("fp32", "bf16")
 
 
 def space_to_depth(x: jax.Array) -> jax.Array:
@@ -375,14 +406,27 @@ def max_pool(x: jax.Array) -> jax.Array:
     return _max_pool_1d(_max_pool_1d(x, 1), 2)
 
 
-IMPLS = {"seed": ("seed", "custom"), "patches": ("patches", "custom"), "conv": ("lax", "flax")}
-"""Encoder formulations by name → (convolution, pool); "conv+custom" etc. also parse."""
+IMPLS = {"seed": ("seed", "custom"), "onednn": ("onednn", "custom"),
+         "patches": ("patches", "custom"), "conv": ("lax", "flax")}
+"""Encoder formulations by name → (convolution, pool); "conv+custom" etc. also parse;
+"auto" is "onednn" where ``sgrl.onednn.available()``, else "seed"."""
+
+CONVS = ("seed", "onednn", "patches", "patches_ad", "lax")
+
+
+def resolve_impl(impl: str) -> str:
+    """``impl`` with "auto" replaced by the formulation it runs here."""
+    if impl == "auto":
+        return "onednn" if onednn.available() else "seed"
+    return impl
 
 
 def _parse_impl(impl: str) -> tuple[str, str]:
+    impl = resolve_impl(impl)
     conv, pool = IMPLS.get(impl) or tuple(impl.split("+"))
-    if conv not in ("seed", "patches", "patches_ad", "lax") or pool not in ("custom", "flax"):
-        raise ValueError(f"unknown encoder impl {impl!r}")
+    if conv not in CONVS or pool not in ("custom", "flax"):
+        raise ValueError(f"unknown encoder impl {impl!r}: use auto, {', '.join(IMPLS)}, "
+                         f"or <conv>+<pool> with conv in {CONVS} and pool in (custom, flax)")
     return conv, pool
 
 
@@ -402,7 +446,8 @@ class ConvBlock(nn.Module):
 
     features: int
     kernel_size: int
-    impl: str = "seed"
+    impl: str = "auto"
+    conv_math: str = "fp32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -410,6 +455,10 @@ class ConvBlock(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         conv, pool = _parse_impl(self.impl)
+        if self.conv_math not in CONV_MATHS or (self.conv_math == "bf16" and conv != "onednn"):
+            raise ValueError(f"conv_math={self.conv_math!r} with encoder impl {self.impl!r}: "
+                             "use 'fp32', or 'bf16' with the oneDNN convolutions (impl "
+                             "'onednn', or 'auto' where sgrl.onednn.available())")
         kernel = kernel.astype(x.dtype)
         if conv == "seed" and pool == "custom" and _s2d_ok(x, k):
             # A one-channel input on the space-to-depth grid: a 3×3 conv with 4 input and
@@ -422,6 +471,11 @@ class ConvBlock(nn.Module):
                 x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
         elif conv == "seed":
             y = seed_conv(x, kernel)
+        elif conv == "onednn":  # the plain layout: oneDNN runs the one-channel layer well
+            # bf16 products only where oneDNN's bf16 kernels are the faster ones: not
+            # for the one-channel first layer (experiments.bench_layers).
+            bf16 = self.conv_math == "bf16" and c > 1
+            y = (dnn_conv_bf16 if bf16 else dnn_conv)(x, kernel)
         elif conv == "patches":
             y = patch_conv(x, kernel, k, k)
         else:  # "patches_ad": the same im2col, differentiated by JAX
@@ -436,26 +490,31 @@ class Encoder(nn.Module):
 
     Attributes:
       hidden: H, the width of the dense layer (64 in the paper).
-      impl: "seed" (default: XLA's convolutions, once per seed under vmap, the
+      impl: "auto" (default: "onednn" where ``sgrl.onednn.available()``, else
+        "seed"), "onednn" (oneDNN's convolutions through XLA's FFI, once per seed
+        under vmap), "seed" (XLA's convolutions, once per seed under vmap, the
         one-channel first layer on the space-to-depth grid when the frame sides are
         even), "patches" (matmul formulation), "conv" (lax.conv + nn.max_pool, the
-        reference), or "<conv>+<pool>" with conv in {seed, patches, patches_ad, lax}
-        and pool in {custom, flax}.
+        reference), or "<conv>+<pool>" with conv in ``CONVS`` and pool in
+        {custom, flax}.
+      conv_math: "fp32", or "bf16" (oneDNN only: bf16 products, f32 accumulation;
+        the learner uses it for the memory refresh, ``LearnerConfig.refresh_math``).
       dtype: compute dtype of the convolutions (parameters stay f32).
     """
 
     hidden: int = 64
-    impl: str = "seed"
+    impl: str = "auto"
     channels: Sequence[int] = (32, 32, 64)
     kernels: Sequence[int] = (5, 3, 2)
     dtype: jnp.dtype = jnp.float32
+    conv_math: str = "fp32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         """Args: obs u8[B, h, w, 1] (any h, w ≥ 15). Returns: f32[B, H], ReLU'd."""
         x = obs.astype(self.dtype) / 255.0
         for i, (ch, k) in enumerate(zip(self.channels, self.kernels, strict=True)):
-            x = ConvBlock(ch, k, self.impl, name=f"conv{i}")(x)
+            x = ConvBlock(ch, k, self.impl, self.conv_math, name=f"conv{i}")(x)
         x = x.reshape(x.shape[0], -1).astype(jnp.float32)
         return nn.relu(nn.Dense(self.hidden, name="dense")(x))
 

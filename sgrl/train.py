@@ -650,7 +650,8 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
               + (f" (resuming at step {run.t})" if run.t else ""))
         print(f"sgrl: replay {run.replay.bytes_per_seed() / 2**20:.1f} MiB per seed, expert "
               f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs, allocator "
-              f"{allocator.active()}")
+              f"{allocator.active()}, encoder "
+              f"{L.encoder(run.lcfg).impl} (refresh {L.refresh_math(run.lcfg)} products)")
         handlers = _catch_stop_signals(run)
         start = time.perf_counter()
         epoch_start = start

@@ -7,7 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgrl import networks
+from sgrl import networks, onednn
+
+ONEDNN = pytest.param("onednn", marks=pytest.mark.skipif(
+    not onednn.available(), reason="oneDNN convolutions not built (tests/test_onednn.py)"))
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +35,7 @@ def test_encoder_has_the_papers_four_layers(full_size):
     assert float(phi.min()) >= 0.0  # ReLU after the dense layer too
 
 
-@pytest.mark.parametrize("impl", ["seed", "patches"])
+@pytest.mark.parametrize("impl", ["seed", ONEDNN, "patches"])
 def test_fast_formulations_equal_lax_conv_forward_and_gradient(full_size, impl):
     obs, params = full_size
 
@@ -100,7 +103,7 @@ def test_conv_patches_ordering_matches_kernel_layout():
     chex.assert_trees_all_close(ours, ref, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["seed", "patches"])
+@pytest.mark.parametrize("impl", ["seed", ONEDNN, "patches"])
 def test_seed_vmap_equals_per_seed_without_grouped_convolutions(impl):
     obs = jax.random.randint(jax.random.key(6), (2, 3, 16, 16, 1), 0, 256).astype(jnp.uint8)
     enc = networks.Encoder(impl=impl)

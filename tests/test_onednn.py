@@ -1,0 +1,99 @@
+"""oneDNN's convolutions (sgrl.onednn, FFI calls): the same function as lax's, in value
+and VJP, under vmap, in bf16 products, and the refresh that uses them."""
+
+import platform
+import sys
+from functools import partial
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgrl import learner, networks, onednn, subgoals
+
+# Where the Makefile builds it (Linux x86-64 with g++), the library must be there:
+# a broken build fails here instead of silently running XLA's convolutions.
+BUILDS_HERE = sys.platform == "linux" and platform.machine() == "x86_64"
+pytestmark = pytest.mark.skipif(not BUILDS_HERE and not onednn.available(),
+                                reason="oneDNN convolutions are built on Linux x86-64 only")
+
+
+def test_the_library_is_built_and_auto_picks_it():
+    assert onednn.available(), "run: python -m sgrl.onednn build (make does it)"
+    assert networks.resolve_impl("auto") == "onednn"
+    assert learner.encoder(learner.LearnerConfig()).impl == "onednn"
+    assert learner.refresh_math(learner.LearnerConfig()) == "bf16"
+
+
+def lax_conv(x, k):
+    return jax.lax.conv_general_dilated(x, k, (1, 1), "SAME",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+LAYERS = [(80, 1, 32, 5), (39, 32, 32, 3), (19, 32, 64, 2), (9, 3, 5, 4)]  # (side, C, F, k)
+
+
+@pytest.mark.parametrize("side,c,f,k", LAYERS)
+def test_conv_and_its_vjp_equal_lax(side, c, f, k):
+    x = jax.random.normal(jax.random.key(0), (3, side, side, c))
+    kernel = jax.random.normal(jax.random.key(1), (k, k, c, f)) * 0.2
+    y_ref, vjp_ref = jax.vjp(lax_conv, x, kernel)
+    y, vjp = jax.jit(partial(jax.vjp, networks.dnn_conv))(x, kernel)
+    dy = jax.random.normal(jax.random.key(2), y_ref.shape)
+    chex.assert_trees_all_close(y, y_ref, rtol=1e-5, atol=1e-4)
+    chex.assert_trees_all_close(vjp(dy), vjp_ref(dy), rtol=1e-4, atol=1e-3)
+
+
+def test_bf16_products_are_close_to_fp32_but_not_equal():
+    x = jax.random.normal(jax.random.key(3), (4, 19, 19, 32))
+    kernel = jax.random.normal(jax.random.key(4), (3, 3, 32, 32)) * 0.2
+    ref = lax_conv(x, kernel)
+    y = jax.jit(networks.dnn_conv_bf16)(x, kernel)
+    err = float(jnp.max(jnp.abs(y - ref)) / jnp.max(jnp.abs(ref)))
+    assert 1e-5 < err < 1e-2  # bf16 products (8-bit mantissa), f32 accumulation
+    grads = jax.jit(jax.grad(lambda x, k: jnp.sum(networks.dnn_conv_bf16(x, k) ** 2),
+                             (0, 1)))(x, kernel)
+    ref_grads = jax.grad(lambda x, k: jnp.sum(lax_conv(x, k) ** 2), (0, 1))(x, kernel)
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert float(jnp.max(jnp.abs(g - r)) / jnp.max(jnp.abs(r))) < 2e-2
+
+
+def test_vmap_over_per_seed_kernels_is_one_call_per_seed():
+    x = jax.random.normal(jax.random.key(5), (3, 2, 12, 12, 4))
+    kernel = jax.random.normal(jax.random.key(6), (3, 3, 3, 4, 6))
+    loss = lambda x, k: jnp.sum(networks.dnn_conv(x, k) ** 2)  # noqa: E731
+    f = jax.jit(jax.vmap(jax.value_and_grad(loss, (0, 1))))
+    hlo = f.lower(x, kernel).compile().as_text()
+    assert hlo.count("sgrl_onednn_conv_fwd") >= 3 and "feature_group_count" not in hlo
+    value, grads = f(x, kernel)
+    for s in range(3):
+        v, g = jax.value_and_grad(lambda x, k: jnp.sum(lax_conv(x, k) ** 2), (0, 1))(
+            x[s], kernel[s])
+        chex.assert_trees_all_close((value[s], grads[0][s], grads[1][s]), (v, *g),
+                                    rtol=1e-4, atol=1e-3)
+
+
+def test_bad_operands_get_an_error_that_names_them():
+    with pytest.raises(Exception, match="rank 4"):
+        jax.block_until_ready(onednn.conv(jnp.zeros((2, 8, 8)), jnp.zeros((3, 3, 8, 4))))
+    with pytest.raises(Exception, match="f32 or bf16"):
+        jax.block_until_ready(onednn.conv(jnp.zeros((1, 8, 8, 2), jnp.float16),
+                                          jnp.zeros((3, 3, 2, 4), jnp.float16)))
+    with pytest.raises(ValueError, match="conv_math"):
+        networks.Encoder(impl="seed", conv_math="bf16").init(
+            jax.random.key(0), jnp.zeros((1, 16, 16, 1), jnp.uint8))
+
+
+def test_bf16_refresh_is_close_to_the_fp32_refresh_and_keeps_the_top_k():
+    cfg = learner.LearnerConfig(num_actions=3)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (41, 80, 80, 1), dtype=np.uint8)
+    mem = subgoals.make_memory(frames, np.stack([np.arange(40), np.arange(1, 41)], 1))
+    params = jax.jit(partial(learner.init, cfg=cfg))(jax.random.key(0)).params
+    fp32 = learner.LearnerConfig(num_actions=3, refresh_math="fp32")
+    bf16 = jax.jit(learner.make_refresh(cfg, chunk_size=16))(params, mem).cache
+    ref = jax.jit(learner.make_refresh(fp32, chunk_size=16))(params, mem).cache
+    rel = float(jnp.max(jnp.abs(bf16 - ref)) / jnp.max(jnp.abs(ref)))
+    assert 0 < rel < 2e-2
