@@ -1,9 +1,16 @@
-"""The first conv layer at batch 64: plain 5×5 one-channel vs the space-to-depth form.
+"""The encoder's three conv layers at batch 64, one jit per cell, medians of 9 calls.
 
-Times the forward and the weight gradient of each under XLA's Eigen convolutions
-(sgrl's update and refresh setting) and under its default YNN kernels, one jit each,
-medians of 9 calls. ``sgrl.networks`` runs the first layer on the s2d grid because
-of these numbers (docs/method.md).
+For each layer: forward, input gradient and weight gradient (the first layer needs no
+input gradient) under
+
+* XLA's convolutions with sgrl's update options (Eigen), the first layer both plain
+  and on the space-to-depth grid (``impl="seed"`` uses the s2d form);
+* oneDNN through XLA's FFI (``sgrl.onednn``, ``impl="onednn"``), fp32 and with bf16
+  products (``conv_math="bf16"``, which the refresh uses on the layers where it wins).
+
+Each XLA cell includes the transposes XLA adds around its convolution. The choices in
+``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only past the
+first layer) come from this table (docs/method.md).
 
     python -m experiments.bench_layers
 """
@@ -15,7 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import learner, networks
+from sgrl import learner, networks, onednn
+
+B = 64
+LAYERS = (("conv0 5×5×1→32, 80×80", 80, 1, 32, 5), ("conv1 3×3×32→32, 39×39", 39, 32, 32, 3),
+          ("conv2 2×2×32→64, 19×19", 19, 32, 64, 2))
 
 
 def median_ms(f, *args, reps: int = 9) -> float:
@@ -29,28 +40,43 @@ def median_ms(f, *args, reps: int = 9) -> float:
     return statistics.median(times) * 1e3
 
 
+def s2d_conv(x, k):
+    return networks._lax_conv(networks.space_to_depth(x), networks.s2d_kernel(k))
+
+
+def parts(conv):
+    """(forward, input gradient, weight gradient) functions of a differentiable conv."""
+    return (conv, lambda x, k, dy: jax.vjp(lambda x: conv(x, k), x)[1](dy)[0],
+            lambda x, k, dy: jax.vjp(lambda k: conv(x, k), k)[1](dy)[0])
+
+
 def main() -> None:
     rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.standard_normal((64, 80, 80, 1), np.float32))
-    kernel = jnp.asarray(rng.standard_normal((5, 5, 1, 32), np.float32) * 0.1)
-    conv = networks._lax_conv
-
-    def s2d(x, k):
-        return conv(networks.space_to_depth(x), networks.s2d_kernel(k))
-
-    def dw(f):
-        return lambda x, dy, k: jax.vjp(lambda k: f(x, k), k)[1](dy)[0]
-    dy = jnp.asarray(rng.standard_normal((64, 80, 80, 32), np.float32))
-    dz = jnp.asarray(rng.standard_normal((64, 40, 40, 128), np.float32))
-    print("| first conv layer, batch 64 | Eigen (ms) | YNN (ms) |")
-    print("|---|---|---|")
-    for name, f, args in (("forward, plain 5×5×1→32", conv, (x, kernel)),
-                          ("forward, s2d 3×3×4→128", s2d, (x, kernel)),
-                          ("weight gradient, plain", dw(conv), (x, dy, kernel)),
-                          ("weight gradient, s2d", dw(s2d), (x, dz, kernel))):
-        ms = [median_ms(jax.jit(f, compiler_options=o), *args)
-              for o in (learner.compiler_options("update"), {})]
-        print(f"| {name} | {ms[0]:.2f} | {ms[1]:.2f} |", flush=True)
+    impls = [("XLA (Eigen)", networks._lax_conv)]
+    if onednn.available():
+        impls += [("oneDNN fp32", networks.dnn_conv), ("oneDNN bf16 products",
+                                                        networks.dnn_conv_bf16)]
+    else:
+        print("(oneDNN convolutions not built: python -m sgrl.onednn build)")
+    opts = learner.compiler_options("update")
+    print("| layer, batch 64 | formulation | forward (ms) | input grad (ms) | weight grad (ms) |")
+    print("|---|---|---|---|---|")
+    for name, side, c, f, k in LAYERS:
+        x = jnp.asarray(rng.standard_normal((B, side, side, c), np.float32))
+        kernel = jnp.asarray(rng.standard_normal((k, k, c, f), np.float32) * 0.1)
+        dy = jnp.asarray(rng.standard_normal((B, side, side, f), np.float32))
+        rows = list(impls)
+        if c == 1:
+            rows.insert(1, ("XLA (Eigen), s2d 3×3×4→128", s2d_conv))
+        for label, conv in rows:
+            cells = []
+            for i, fn in enumerate(parts(conv)):
+                if i == 1 and c == 1:
+                    cells.append("—")  # the frames need no gradient
+                    continue
+                args = (x, kernel) if i == 0 else (x, kernel, dy)
+                cells.append(f"{median_ms(jax.jit(fn, compiler_options=opts), *args):.2f}")
+            print(f"| {name} | {label} | {' | '.join(cells)} |", flush=True)
 
 
 if __name__ == "__main__":

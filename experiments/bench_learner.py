@@ -9,6 +9,7 @@ on a noisy shared CPU.
     python -m experiments.bench_learner --no-grid --allocators  # skip the option grid
 """
 
+import dataclasses
 import json
 import os
 import resource
@@ -22,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import allocator, learner, subgoals
+from sgrl import allocator, learner, onednn, subgoals
 
 B, N_PAIRS, SHAPE, N_STEP, A = 64, 10_000, (80, 80, 1), 5, 4
 REPS = 5
@@ -167,7 +168,7 @@ OPTIONS = {
     "eigen-conv+fast-math": {**EIGEN_CONV, "xla_cpu_enable_fast_math": True},
     "eigen-conv+vec512": {**EIGEN_CONV, "xla_cpu_prefer_vector_width": 512},
 }
-IMPLS = ("conv", "lax+custom", "seed", "patches")
+IMPLS = ("conv", "lax+custom", "seed", "patches", "onednn")
 
 
 def row(name: str, value: float, unit: str, note: str = "") -> None:
@@ -176,7 +177,8 @@ def row(name: str, value: float, unit: str, note: str = "") -> None:
 
 def bench_update_grid(rng, memory):
     """dqn updates/s for encoder formulations × XLA option sets, all interleaved."""
-    configs = [(impl, opt) for impl in IMPLS for opt in ("default", "eigen-conv")]
+    impls = [i for i in IMPLS if i != "onednn" or onednn.available()]
+    configs = [(impl, opt) for impl in impls for opt in ("default", "eigen-conv")]
     configs += [("seed", opt) for opt in ("no-ynn", "eigen-conv+fast-math",
                                           "eigen-conv+vec512")]
     steps = {}
@@ -194,34 +196,52 @@ def bench_defaults(rng, memory, peak):
     opts = learner.compiler_options("update")
     dqn = learner.LearnerConfig(agent="dqn", num_actions=A)
     ours = learner.LearnerConfig(agent="ours", num_actions=A)
+    xla = {"encoder_impl": "seed", "num_actions": A}
     times = interleaved({"dqn": update_step(dqn, opts, rng, memory),
-                         "ours": update_step(ours, opts, rng, memory)})
+                         "ours": update_step(ours, opts, rng, memory),
+                         "dqn xla": update_step(learner.LearnerConfig(agent="dqn", **xla), opts,
+                                                rng, memory),
+                         "ours xla": update_step(learner.LearnerConfig(agent="ours", **xla), opts,
+                                                 rng, memory)})
     t_dqn, t_ours = times["dqn"], times["ours"]
+    impl = learner.encoder(dqn).impl
     row("dqn update (sgrl default)", 1 / t_dqn, "updates/s",
-        f"encoder={dqn.encoder_impl}, xla=learner.compiler_options('update')")
-    row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s")
+        f"encoder={impl}, xla=learner.compiler_options('update')")
+    row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s", f"encoder={impl}")
+    for agent in ("dqn", "ours"):
+        row(f"{agent} update, encoder=seed (XLA's convolutions)", 1 / times[f"{agent} xla"],
+            "updates/s", f"default is {times[f'{agent} xla'] / times[agent]:.2f} × faster")
     flops = update_flops(dqn)
     achieved = flops / t_dqn
     row("dqn update FLOPs (from layer shapes)", flops / 1e9, "GFLOP")
     row("dqn update achieved", achieved / 1e9, "GFLOP/s", f"{achieved / peak:.1%} of peak")
     for agent in ("ours", "dqn"):
         cfg = learner.LearnerConfig(agent=agent, num_actions=A)
-        for impl, opt in (("seed", "act"), ("seed", "update"), ("patches", "act"),
-                          ("conv", "act")):
+        for impl, opt in (("seed", "act"), ("seed", "update"), ("onednn", "update"),
+                          ("patches", "act"), ("conv", "act")):
+            if impl == "onednn" and not onednn.available():
+                continue
             cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
             row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
     params = jax.jit(partial(learner.init, cfg=ours))(jax.random.key(3)).params
-    refresh = {(chunk, name): jax.jit(learner.make_refresh(ours, chunk), compiler_options=opt)
-               for chunk, name, opt in ((256, "sgrl", learner.compiler_options("refresh")),
-                                        (1024, "sgrl", learner.compiler_options("refresh")),
-                                        (256, "default (YNN)", None))}
-    times = interleaved({k: partial(f, params, memory) for k, f in refresh.items()}, reps=2)
-    for (chunk, name), t in times.items():
-        row(f"refresh {N_PAIRS + 1} frames, chunk {chunk}, xla={name}", t, "s",
-            f"= {t / t_ours:.1f} ours updates")
-    t_refresh = {chunk: t for (chunk, name), t in times.items() if name == "sgrl"}
-    return t_dqn, t_ours, achieved, min(t_refresh.values())
+    chunk, ropts = learner.REFRESH_CHUNK, learner.compiler_options("refresh")
+    variants = {  # name: (config, chunk, XLA options)
+        f"sgrl default: encoder={impl}, {learner.refresh_math(ours)} products":
+            (ours, chunk, ropts),
+        "encoder=seed (XLA), chunk 256": (learner.LearnerConfig(agent="ours", **xla), 256, ropts),
+        "encoder=seed (XLA), chunk 256, YNN": (learner.LearnerConfig(agent="ours", **xla), 256,
+                                               None)}
+    if impl == "onednn":
+        variants[f"encoder=onednn, fp32 products, chunk {chunk}"] = (
+            dataclasses.replace(ours, refresh_math="fp32"), chunk, ropts)
+        variants["encoder=onednn, bf16 products, chunk 1024"] = (ours, 1024, ropts)
+    fns = {name: partial(jax.jit(learner.make_refresh(cfg, c), compiler_options=o), params,
+                         memory) for name, (cfg, c, o) in variants.items()}
+    times = interleaved(fns, reps=2)
+    for name, t in times.items():
+        row(f"refresh {N_PAIRS + 1} frames, {name}", t, "s", f"= {t / t_ours:.1f} ours updates")
+    return t_dqn, t_ours, achieved, next(iter(times.values()))
 
 
 def bytes_per_seed_update(cfg, options, rng, memory,

@@ -152,8 +152,12 @@ def _make_seed_conv(fwd, dx, dw, doc: str):
     def conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
         return fwd(x, kernel)
 
-    conv.defvjp(lambda x, k: (fwd(x, k), (x, k)),
-                lambda res, dy: (dx(dy, res[1]), dw(res[0], dy, res[1])))
+    def bwd(res, dy):
+        x, k = res
+        # Inside shard_map a custom VJP's cotangent must carry its primal's axis types.
+        return onednn.vary_like(dx(dy, k), x), onednn.vary_like(dw(x, dy, k), k)
+
+    conv.defvjp(lambda x, k: (fwd(x, k), (x, k)), bwd)
     conv.__doc__ = doc
     return conv
 

@@ -83,8 +83,23 @@ def _call(name: str, out: jax.ShapeDtypeStruct, a: jax.Array, b: jax.Array,
     if not available():
         raise RuntimeError("sgrl's oneDNN convolutions are not built: python -m sgrl.onednn "
                            "build (or use encoder impl 'seed')")
-    return jax.ffi.ffi_call(f"sgrl_onednn_conv_{name}", out, vmap_method="sequential")(
+    y = jax.ffi.ffi_call(f"sgrl_onednn_conv_{name}", out, vmap_method="sequential")(
         a, b, bf16_math=np.int64(bf16_math))
+    # An FFI result carries no manual-axis type. Inside shard_map it would count as
+    # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
+    return vary_like(y, a, b)
+
+
+def vary_like(y: jax.Array, *xs: jax.Array) -> jax.Array:
+    """``y`` marked as varying over every manual mesh axis (shard_map) that ``xs`` vary over."""
+    missing = set().union(*(_varying(x) for x in xs)) - _varying(y)
+    return jax.lax.pcast(y, tuple(sorted(missing)), to="varying") if missing else y
+
+
+def _varying(x: jax.Array) -> frozenset:
+    aval = jax.typeof(x)
+    mat = getattr(aval, "mat", None)  # jax 0.10: a ManualAxisType; earlier jax: aval.vma
+    return frozenset(mat.varying if mat is not None else getattr(aval, "vma", ()))
 
 
 def conv(x: jax.Array, kernel: jax.Array, bf16_math: bool = False) -> jax.Array:
