@@ -226,7 +226,8 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
     from sgrl.train import load_trained
 
     trained = load_trained(reference)
-    enc = L.encoder(trained.lcfg, trained.lcfg.act_impl)
+    # The encoder the refresh runs (oneDNN's bf16 products where built: L.refresh_math).
+    enc = L.encoder(trained.lcfg, trained.lcfg.encoder_impl, L.refresh_math(trained.lcfg))
     frames = np.asarray(trained.memory.frames)
     for i in range(trained.cfg.seeds):
         best = jax.tree.map(lambda x, i=i: x[i], trained.best_params)
