@@ -64,11 +64,12 @@ def main() -> None:
     for name, side, c, f, k in LAYERS:
         x = jnp.asarray(rng.standard_normal((B, side, side, c), np.float32))
         kernel = jnp.asarray(rng.standard_normal((k, k, c, f), np.float32) * 0.1)
-        dy = jnp.asarray(rng.standard_normal((B, side, side, f), np.float32))
         rows = list(impls)
         if c == 1:
             rows.insert(1, ("XLA (Eigen), s2d 3×3×4→128", s2d_conv))
         for label, conv in rows:
+            out = jax.eval_shape(conv, x, kernel).shape  # the s2d form's is [B, 40, 40, 4F]
+            dy = jnp.asarray(rng.standard_normal(out, np.float32))
             cells = []
             for i, fn in enumerate(parts(conv)):
                 if i == 1 and c == 1:

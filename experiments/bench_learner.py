@@ -217,13 +217,13 @@ def bench_defaults(rng, memory, peak):
     row("dqn update achieved", achieved / 1e9, "GFLOP/s", f"{achieved / peak:.1%} of peak")
     for agent in ("ours", "dqn"):
         cfg = learner.LearnerConfig(agent=agent, num_actions=A)
-        for impl, opt in (("seed", "act"), ("seed", "update"), ("onednn", "update"),
-                          ("patches", "act"), ("conv", "act")):
-            if impl == "onednn" and not onednn.available():
+        for act_impl, opt in (("seed", "act"), ("seed", "update"), ("onednn", "update"),
+                              ("patches", "act"), ("conv", "act")):
+            if act_impl == "onednn" and not onednn.available():
                 continue
-            cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=impl)
+            cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=act_impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
-            row(f"act batch-1 {agent}, encoder={impl}, xla={opt} options", t * 1e3, "ms")
+            row(f"act batch-1 {agent}, encoder={act_impl}, xla={opt} options", t * 1e3, "ms")
     params = jax.jit(partial(learner.init, cfg=ours))(jax.random.key(3)).params
     chunk, ropts = learner.REFRESH_CHUNK, learner.compiler_options("refresh")
     variants = {  # name: (config, chunk, XLA options)
@@ -238,7 +238,7 @@ def bench_defaults(rng, memory, peak):
         variants["encoder=onednn, bf16 products, chunk 1024"] = (ours, 1024, ropts)
     fns = {name: partial(jax.jit(learner.make_refresh(cfg, c), compiler_options=o), params,
                          memory) for name, (cfg, c, o) in variants.items()}
-    times = interleaved(fns, reps=2)
+    times = interleaved(fns, reps=3)
     for name, t in times.items():
         row(f"refresh {N_PAIRS + 1} frames, {name}", t, "s", f"= {t / t_ours:.1f} ours updates")
     return t_dqn, t_ours, achieved, next(iter(times.values()))
