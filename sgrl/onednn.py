@@ -19,6 +19,7 @@ False and the encoder's ``impl="auto"`` falls back to XLA's convolutions
 
 import ctypes
 import functools
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -67,6 +68,11 @@ def available() -> bool:
         print(f"sgrl: {LIBRARY.name} is older than {SOURCE.name}; using XLA's convolutions "
               "(rebuild: python -m sgrl.onednn build)", file=sys.stderr)
         return False
+    # OpenMP threads that sleep when a convolution ends, instead of spinning on the
+    # cores that XLA's own threads need next (libgomp reads this once, when loaded).
+    # With OMP_WAIT_POLICY=active the spinning slowed even an XLA-only update in the
+    # same process 1.6–2 × (probes, docs/method.md). A user's setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "passive")
     try:
         lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
     except OSError as e:

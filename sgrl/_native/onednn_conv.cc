@@ -12,14 +12,20 @@
 // fpmath_mode::bf16, i.e. AMX on CPUs that have it) and f32 accumulation.
 //
 // Primitive descriptors are built once per shape and cached; every call
-// allocates its own scratchpad. Calls run one at a time (run_mu): each one
-// already spreads over every core with OpenMP, and XLA may issue two at once
-// from its own threads (the online and the target network's forward).
+// allocates its own scratchpad. Calls run one at a time, all on one worker thread
+// (Worker): each already spreads over every core with OpenMP, and XLA issues them
+// from several threads of its own (the online and the target network's forward,
+// the seeds of a vmapped update).
 
+#include <condition_variable>
 #include <cstdint>
+#include <deque>
+#include <functional>
+#include <future>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <thread>
 #include <tuple>
 #include <vector>
 
@@ -83,7 +89,59 @@ struct Entry {
 using Key = std::tuple<int, memory::dims, memory::dims, int, int, int, int>;
 
 std::mutex cache_mu;
-std::mutex run_mu;  // one convolution at a time: each already uses every core
+
+// Every convolution runs on this one thread, so only one OpenMP team ever exists. When
+// XLA's own threads called oneDNN directly, each became the master of its own team, and
+// an idle team's threads spun while the other computed (5 vmapped seeds ran at 0.85 ×
+// the same updates in turn; experiments.bench_learner's seed rows).
+class Worker {
+ public:
+  Worker() : thread_([this] { Loop(); }) {}
+  ~Worker() {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      stop_ = true;
+    }
+    cv_.notify_all();
+    thread_.join();
+  }
+  // Runs `job` on the worker thread and returns when it is done.
+  void Run(const std::function<void()>& job) {
+    std::promise<void> done;
+    auto finished = done.get_future();
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      jobs_.push_back([&] { job(); done.set_value(); });
+    }
+    cv_.notify_one();
+    finished.wait();
+  }
+
+ private:
+  void Loop() {
+    for (;;) {
+      std::function<void()> job;
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        cv_.wait(lock, [this] { return stop_ || !jobs_.empty(); });
+        if (stop_ && jobs_.empty()) return;
+        job = std::move(jobs_.front());
+        jobs_.pop_front();
+      }
+      job();
+    }
+  }
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<std::function<void()>> jobs_;
+  bool stop_ = false;
+  std::thread thread_;
+};
+
+Worker& TheWorker() {
+  static Worker* worker = new Worker();  // never destroyed: XLA may call at exit
+  return *worker;
+}
 std::map<Key, std::shared_ptr<Entry>> cache;
 
 memory::desc Act(const memory::dims& d, memory::data_type t) {
@@ -157,12 +215,11 @@ ffi::Error Check(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer out) {
   return ffi::Error::Success();
 }
 
-ffi::Error Run(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer b,
-               ffi::AnyBuffer out, int64_t bf16_math) {
+ffi::Error Execute(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer b,
+                   ffi::AnyBuffer out, int64_t bf16_math) {
   try {
     auto e = Get(kind, g, DnnlType(a.element_type()), DnnlType(b.element_type()),
                  DnnlType(out.element_type()), bf16_math != 0);
-    std::lock_guard<std::mutex> run_lock(run_mu);
     dnnl::stream s(Engine());
     std::vector<uint8_t> scratch_buf(e->scratch.get_size());
     memory scratch(e->scratch, Engine(), scratch_buf.data());
@@ -204,6 +261,13 @@ ffi::Error Run(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer b,
     return ffi::Error::Internal(std::string("sgrl onednn conv: ") + err.what());
   }
   return ffi::Error::Success();
+}
+
+ffi::Error Run(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer b,
+               ffi::AnyBuffer out, int64_t bf16_math) {
+  ffi::Error result = ffi::Error::Success();
+  TheWorker().Run([&] { result = Execute(kind, g, a, b, out, bf16_math); });
+  return result;
 }
 
 ffi::Error Fwd(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> y,
