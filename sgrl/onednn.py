@@ -1,8 +1,10 @@
 """oneDNN convolutions as XLA FFI calls: the encoder's fastest CPU convolutions here.
 
 XLA's CPU convolutions (Eigen) need the weight gradient's operands transposed
-([C, H, W, B] and [H, W, B, F]), and run the encoder's layers at 40–70% of
-oneDNN's speed on this machine (``python -m experiments.bench_layers``).
+([C, H, W, B] and [H, W, B, F]). Per layer and pass on this machine they take from
+about oneDNN's time (the second layer's input gradient) to 3.8 × it (the weight
+gradients), transposes included (``python -m experiments.bench_layers``;
+``results/bench_learner_session6.md``).
 ``sgrl/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
 as three FFI handlers; this module builds, loads and calls them.
