@@ -235,7 +235,7 @@ def bench_defaults(rng, memory, peak):
     if impl == "onednn":
         variants[f"encoder=onednn, fp32 products, chunk {chunk}"] = (
             dataclasses.replace(ours, refresh_math="fp32"), chunk, ropts)
-        variants["encoder=onednn, bf16 products, chunk 1024"] = (ours, 1024, ropts)
+        variants["encoder=onednn, bf16 products, chunk 512"] = (ours, 512, ropts)
     fns = {name: partial(jax.jit(learner.make_refresh(cfg, c), compiler_options=o), params,
                          memory) for name, (cfg, c, o) in variants.items()}
     times = interleaved(fns, reps=3)

@@ -338,8 +338,10 @@ def make_act(cfg: LearnerConfig):
     return act
 
 
-REFRESH_CHUNK = 512
-"""Frames per refresh chunk: 512 beat 256 and 1024 with oneDNN (docs/method.md)."""
+REFRESH_CHUNK = 32
+"""Frames per refresh chunk. With oneDNN, 16–32 frames ran 9–10% faster than 512 in
+two interleaved probes (the first layer's 26 MB output stays in cache for its pool);
+``experiments.bench_learner`` times 32 against 512."""
 
 
 def make_refresh(cfg: LearnerConfig, chunk_size: int = REFRESH_CHUNK):
