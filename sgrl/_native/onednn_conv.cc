@@ -293,21 +293,15 @@ ffi::Error BwdWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<ffi::AnyB
 
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvFwd, Fwd,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Ret<ffi::AnyBuffer>()
-                                  .Attr<int64_t>("bf16_math"));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvBwdData, BwdData,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Ret<ffi::AnyBuffer>()
-                                  .Attr<int64_t>("bf16_math"));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvBwdWeights, BwdWeights,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Arg<ffi::AnyBuffer>()
-                                  .Ret<ffi::AnyBuffer>()
-                                  .Attr<int64_t>("bf16_math"));
+// The three handlers' signature: two operands, one result, the bf16_math attribute.
+auto Binding() {
+  return ffi::Ffi::Bind()
+      .Arg<ffi::AnyBuffer>()
+      .Arg<ffi::AnyBuffer>()
+      .Ret<ffi::AnyBuffer>()
+      .Attr<int64_t>("bf16_math");
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvFwd, Fwd, Binding());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvBwdData, BwdData, Binding());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlOnednnConvBwdWeights, BwdWeights, Binding());
