@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
-$(NATIVE): sgrl/_native/onednn_conv.cc $(STAMP)
+$(NATIVE): $(wildcard sgrl/_native/*.cc sgrl/_native/*.h) $(STAMP)
 	$(PY) -m sgrl.onednn build --optional
 
 test: $(STAMP) $(NATIVE)

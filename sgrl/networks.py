@@ -396,6 +396,46 @@ def _pool_bias_relu_fwd(y, bias, split):
 pool_bias_relu.defvjp(_pool_bias_relu_fwd, lambda split, vjp, g: vjp(g))
 
 
+def dnn_pool_bias_relu(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """``pool_bias_relu`` (not split) as sgrl's native kernels (``sgrl.onednn``):
+    one pass forward, writing the winning tap as an int8 residual, and one backward,
+    each run once per seed under vmap.
+
+    Args:
+      y: f32[B, H, W, F] conv output; bias: f32[F].
+
+    Returns:
+      f32[B, (H−3)//2+1, (W−3)//2+1, F].
+    """
+    return _dnn_pool(tuple(y.shape[1:3]))(y, bias)
+
+
+@functools.cache
+def _dnn_pool(hw: tuple[int, int]):
+    """The custom-VJP pool for frames of height and width ``hw`` (the backward's
+    output shape, which the pooled cotangent does not determine)."""
+    fwd = per_seed(onednn.pool_bias_relu)
+    bwd = per_seed(lambda g, arg: onednn.pool_bias_relu_grad(g, arg, (g.shape[0], *hw,
+                                                                      g.shape[-1])))
+
+    @jax.custom_vjp
+    def pool(y, bias):
+        # Undifferentiated (the target network, the refresh), XLA's one fused nine-tap
+        # pass is the faster one (it writes no residual), and computes the same floats.
+        return pool_bias_relu(y, bias)
+
+    def pool_fwd(y, bias):
+        out, arg = fwd(y, bias)
+        return out, arg
+
+    def pool_bwd(arg, g):
+        dy, db = bwd(g, arg)
+        return onednn.vary_like(dy, g), onednn.vary_like(db, g)
+
+    pool.defvjp(pool_fwd, pool_bwd)
+    return pool
+
+
 def max_pool(x: jax.Array) -> jax.Array:
     """3×3 stride-2 VALID max-pool as two separable 1-D pools with a cheap VJP.
 
@@ -410,12 +450,15 @@ def max_pool(x: jax.Array) -> jax.Array:
     return _max_pool_1d(_max_pool_1d(x, 1), 2)
 
 
-IMPLS = {"seed": ("seed", "custom"), "onednn": ("onednn", "custom"),
+IMPLS = {"seed": ("seed", "custom"), "onednn": ("onednn", "native"),
          "patches": ("patches", "custom"), "conv": ("lax", "flax")}
 """Encoder formulations by name → (convolution, pool); "conv+custom" etc. also parse;
 "auto" is "onednn" where ``sgrl.onednn.available()``, else "seed"."""
 
 CONVS = ("seed", "onednn", "patches", "patches_ad", "lax")
+POOLS = ("native", "custom", "flax")
+"""Pools: sgrl's C++ kernel (``dnn_pool_bias_relu``), XLA's custom VJP (``pool_bias_relu``),
+``nn.max_pool``."""
 
 
 def resolve_impl(impl: str) -> str:
@@ -428,9 +471,9 @@ def resolve_impl(impl: str) -> str:
 def _parse_impl(impl: str) -> tuple[str, str]:
     impl = resolve_impl(impl)
     conv, pool = IMPLS.get(impl) or tuple(impl.split("+"))
-    if conv not in CONVS or pool not in ("custom", "flax"):
+    if conv not in CONVS or pool not in POOLS:
         raise ValueError(f"unknown encoder impl {impl!r}: use auto, {', '.join(IMPLS)}, "
-                         f"or <conv>+<pool> with conv in {CONVS} and pool in (custom, flax)")
+                         f"or <conv>+<pool> with conv in {CONVS} and pool in {POOLS}")
     return conv, pool
 
 
@@ -484,7 +527,9 @@ class ConvBlock(nn.Module):
             y = patch_conv(x, kernel, k, k)
         else:  # "patches_ad": the same im2col, differentiated by JAX
             y = conv_patches(x, k, k) @ kernel.reshape(k * k * c, self.features)
-        if pool == "custom":
+        if pool == "native" and y.dtype == jnp.float32:
+            return dnn_pool_bias_relu(y, bias)
+        if pool in ("native", "custom"):  # the native pool is f32 only
             return pool_bias_relu(y, bias)
         return nn.max_pool(nn.relu(y + bias.astype(y.dtype)), (3, 3), (2, 2))
 

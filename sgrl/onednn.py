@@ -29,14 +29,21 @@ from pathlib import Path
 import jax
 import numpy as np
 
-SOURCE = Path(__file__).parent / "_native" / "onednn_conv.cc"
-LIBRARY = SOURCE.with_name("libsgrl_onednn.so")
-_HANDLERS = {"fwd": "SgrlOnednnConvFwd", "bwd_data": "SgrlOnednnConvBwdData",
-             "bwd_weights": "SgrlOnednnConvBwdWeights"}
+NATIVE = Path(__file__).parent / "_native"
+SOURCES = (NATIVE / "onednn_conv.cc", NATIVE / "pool.cc")
+HEADERS = (NATIVE / "worker.h",)
+LIBRARY = NATIVE / "libsgrl_onednn.so"
+_HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
+             "sgrl_onednn_conv_bwd_data": "SgrlOnednnConvBwdData",
+             "sgrl_onednn_conv_bwd_weights": "SgrlOnednnConvBwdWeights",
+             "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_bwd": "SgrlPoolBwd"}
 
 
 def build(quiet: bool = False) -> Path:
-    """Compiles ``SOURCE`` into ``LIBRARY`` against this environment's oneDNN and jaxlib.
+    """Compiles ``SOURCES`` into ``LIBRARY`` against this environment's oneDNN and jaxlib.
+
+    ``-fopenmp`` links the system's GNU OpenMP, the runtime the gomp build of oneDNN
+    uses too, so the pools and the convolutions share one thread team.
 
     Raises:
       RuntimeError: naming what is missing (the compiler, oneDNN's headers) and the fix.
@@ -45,8 +52,8 @@ def build(quiet: bool = False) -> Path:
     if not (prefix / "include" / "oneapi" / "dnnl" / "dnnl.hpp").exists():
         raise RuntimeError(f"oneDNN headers not found under {prefix / 'include'}: "
                            "pip install onednn-devel-cpu-gomp (Linux x86-64)")
-    cmd = ["g++", "-O2", "-std=c++17", "-shared", "-fPIC", "-w", "-o", str(LIBRARY),
-           str(SOURCE), f"-I{jax.ffi.include_dir()}", f"-I{prefix / 'include'}",
+    cmd = ["g++", "-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-w", "-o", str(LIBRARY),
+           *map(str, SOURCES), f"-I{jax.ffi.include_dir()}", f"-I{prefix / 'include'}",
            f"-L{prefix / 'lib'}", "-ldnnl", f"-Wl,-rpath,{prefix / 'lib'}"]
     try:
         out = subprocess.run(cmd, capture_output=True, text=True)
@@ -66,9 +73,10 @@ def available() -> bool:
     than its source), loads, and the default backend is the CPU."""
     if jax.default_backend() != "cpu" or not LIBRARY.exists():
         return False
-    if LIBRARY.stat().st_mtime < SOURCE.stat().st_mtime:
-        print(f"sgrl: {LIBRARY.name} is older than {SOURCE.name}; using XLA's convolutions "
-              "(rebuild: python -m sgrl.onednn build)", file=sys.stderr)
+    stale = [p.name for p in SOURCES + HEADERS if LIBRARY.stat().st_mtime < p.stat().st_mtime]
+    if stale:
+        print(f"sgrl: {LIBRARY.name} is older than {', '.join(stale)}; using XLA's "
+              "convolutions (rebuild: python -m sgrl.onednn build)", file=sys.stderr)
         return False
     # OpenMP threads that sleep when a convolution ends, instead of spinning on the
     # cores that XLA's own threads need next (libgomp reads this once, when loaded).
@@ -81,21 +89,24 @@ def available() -> bool:
         print(f"sgrl: cannot load {LIBRARY}: {e}; using XLA's convolutions", file=sys.stderr)
         return False
     for name, symbol in _HANDLERS.items():
-        jax.ffi.register_ffi_target(f"sgrl_onednn_conv_{name}",
+        jax.ffi.register_ffi_target(name,
                                     jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return True
 
 
-def _call(name: str, out: jax.ShapeDtypeStruct, a: jax.Array, b: jax.Array,
-          bf16_math: bool) -> jax.Array:
+def _call(name: str, out, *args: jax.Array, **attrs):
     if not available():
         raise RuntimeError("sgrl's oneDNN convolutions are not built: python -m sgrl.onednn "
                            "build (or use encoder impl 'seed')")
-    y = jax.ffi.ffi_call(f"sgrl_onednn_conv_{name}", out, vmap_method="sequential")(
-        a, b, bf16_math=np.int64(bf16_math))
+    ys = jax.ffi.ffi_call(name, out, vmap_method="sequential")(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
-    return vary_like(y, a, b)
+    return jax.tree.map(lambda y: vary_like(y, *args), ys)
+
+
+def _conv_call(name: str, out: jax.ShapeDtypeStruct, a: jax.Array, b: jax.Array,
+               bf16_math: bool) -> jax.Array:
+    return _call(f"sgrl_onednn_conv_{name}", out, a, b, bf16_math=np.int64(bf16_math))
 
 
 def vary_like(y: jax.Array, *xs: jax.Array) -> jax.Array:
@@ -116,21 +127,53 @@ def conv(x: jax.Array, kernel: jax.Array, bf16_math: bool = False) -> jax.Array:
     ``bf16_math``: products in bf16 (AMX), accumulation in f32. bf16 inputs also work.
     Not differentiable by itself: ``sgrl.networks.dnn_conv`` adds the VJP.
     """
-    return _call("fwd", jax.ShapeDtypeStruct((*x.shape[:3], kernel.shape[3]), x.dtype),
+    return _conv_call("fwd", jax.ShapeDtypeStruct((*x.shape[:3], kernel.shape[3]), x.dtype),
                  x, kernel, bf16_math)
 
 
 def conv_input_grad(dy: jax.Array, kernel: jax.Array, bf16_math: bool = False) -> jax.Array:
     """∂/∂x of ``conv`` for the output cotangent dy: f32[B, H, W, F] → f32[B, H, W, C]."""
-    return _call("bwd_data", jax.ShapeDtypeStruct((*dy.shape[:3], kernel.shape[2]), dy.dtype),
+    return _conv_call("bwd_data", jax.ShapeDtypeStruct((*dy.shape[:3], kernel.shape[2]), dy.dtype),
                  dy, kernel, bf16_math)
 
 
 def conv_kernel_grad(x: jax.Array, dy: jax.Array, kernel_shape: tuple[int, ...],
                      bf16_math: bool = False) -> jax.Array:
     """∂/∂kernel of ``conv``: Σ over batch and positions, f32[kh, kw, C, F]."""
-    return _call("bwd_weights", jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
+    return _conv_call("bwd_weights", jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
                  x, dy, bf16_math)
+
+
+def pool_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The shape of a 3×3 stride-2 VALID pool's output for an NHWC input of ``shape``."""
+    if len(shape) != 4 or min(shape[1:3]) < 3:
+        raise ValueError(f"the 3×3 pool needs NHWC frames of at least 3×3, got shape {shape}")
+    b, h, w, c = shape
+    return b, (h - 3) // 2 + 1, (w - 3) // 2 + 1, c
+
+
+def pool_bias_relu(y: jax.Array, bias: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """ReLU(max_pool_3×3/2(y) + bias) in one pass, and which tap won each window.
+
+    Args:
+      y: f32[B, H, W, C]; bias: f32[C].
+
+    Returns:
+      out f32[B, Ho, Wo, C], and arg s8[B, Ho, Wo, C]: the winning tap 3·row + column
+      (the first on ties), or −1 where the ReLU cut the window. Not differentiable by
+      itself: ``sgrl.networks.dnn_pool_bias_relu`` adds the VJP (``pool_bias_relu_grad``).
+    """
+    out = pool_shape(y.shape)
+    return tuple(_call("sgrl_pool_fwd", (jax.ShapeDtypeStruct(out, np.float32),
+                                         jax.ShapeDtypeStruct(out, np.int8)), y, bias))
+
+
+def pool_bias_relu_grad(g: jax.Array, arg: jax.Array,
+                        y_shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+    """The VJP of ``pool_bias_relu`` for the output cotangent g: (dy f32[y_shape], db f32[C])."""
+    return tuple(_call("sgrl_pool_bwd", (jax.ShapeDtypeStruct(tuple(y_shape), np.float32),
+                                         jax.ShapeDtypeStruct(y_shape[-1:], np.float32)),
+                       g, arg))
 
 
 def main(argv: list[str] | None = None) -> int:

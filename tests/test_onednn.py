@@ -6,6 +6,7 @@ import sys
 from functools import partial
 
 import chex
+import flax.linen
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,3 +98,58 @@ def test_bf16_refresh_is_close_to_the_fp32_refresh_and_keeps_the_top_k():
     ref = jax.jit(learner.make_refresh(fp32, chunk_size=16))(params, mem).cache
     rel = float(jnp.max(jnp.abs(bf16 - ref)) / jnp.max(jnp.abs(ref)))
     assert 0 < rel < 2e-2
+
+
+def flax_pool_bias_relu(y, bias):
+    return jax.nn.relu(flax.linen.max_pool(y, (3, 3), (2, 2)) + bias)
+
+
+@pytest.mark.parametrize("shape", [(3, 80, 80, 32), (2, 39, 39, 32), (2, 19, 19, 64),
+                                   (1, 8, 7, 5)])
+def test_native_pool_and_its_vjp_equal_flax(shape):
+    y = jax.random.normal(jax.random.key(7), shape) - 1.5  # unique maxima almost surely
+    bias = 0.3 * jax.random.normal(jax.random.key(8), shape[-1:])  # some windows cut
+    out, vjp = jax.jit(partial(jax.vjp, networks.dnn_pool_bias_relu))(y, bias)
+    ref, vjp_ref = jax.vjp(flax_pool_bias_relu, y, bias)
+    np.testing.assert_array_equal(out, ref)  # a max and one add: the same floats
+    assert 0 < float(jnp.mean(out == 0)) < 1
+    g = jax.random.normal(jax.random.key(9), ref.shape)
+    (dy, db), (dy_ref, db_ref) = vjp(g), vjp_ref(g)
+    np.testing.assert_array_equal(dy, dy_ref)  # one g per window tap: exact sums of ≤ 4
+    np.testing.assert_allclose(db, db_ref, rtol=1e-5, atol=1e-4)  # another summation order
+    hlo = jax.jit(jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b))))
+    assert "sgrl_pool_bwd" in hlo.lower(y, bias).as_text()
+
+
+def test_native_pool_sends_a_tied_window_to_its_first_maximum():
+    y = jnp.zeros((1, 3, 3, 2)).at[0, 1, 2, 0].set(1.0).at[0, 2, 0, 0].set(1.0)
+    dy, db = jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b)), (0, 1))(
+        y, jnp.array([0.0, 1.0]))
+    # Channel 0: taps (1, 2) and (2, 0) tie at 1; the first in row-major order wins.
+    # Channel 1: all nine tie at 0 (+ bias 1); tap (0, 0) wins.
+    expected = np.zeros((1, 3, 3, 2), np.float32)
+    expected[0, 1, 2, 0] = expected[0, 0, 0, 1] = 1
+    np.testing.assert_array_equal(dy, expected)
+    np.testing.assert_array_equal(db, [1, 1])
+    # All cut by the ReLU: no gradient anywhere.
+    dy, db = jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b)), (0, 1))(
+        y, jnp.array([-1.0, -1.0]))
+    assert not np.any(dy) and not np.any(db)
+
+
+def test_native_pool_under_vmap_equals_each_seed():
+    y = jax.random.normal(jax.random.key(10), (3, 2, 19, 19, 8))
+    bias = jax.random.normal(jax.random.key(11), (3, 8)) * 0.3
+    loss = lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b) ** 2)  # noqa: E731
+    dy, db = jax.jit(jax.vmap(jax.grad(loss, (0, 1))))(y, bias)
+    ref = lambda y, b: jnp.sum(flax_pool_bias_relu(y, b) ** 2)  # noqa: E731
+    for s in range(3):
+        chex.assert_trees_all_close((dy[s], db[s]), jax.grad(ref, (0, 1))(y[s], bias[s]),
+                                    rtol=1e-5, atol=1e-5)
+
+
+def test_native_pool_bad_operands_get_an_error_that_names_them():
+    with pytest.raises(Exception, match="at least 3×3"):
+        jax.block_until_ready(onednn.pool_bias_relu(jnp.zeros((1, 2, 8, 4)), jnp.zeros(4)))
+    with pytest.raises(Exception, match="shapes do not match"):
+        jax.block_until_ready(onednn.pool_bias_relu(jnp.zeros((1, 8, 8, 4)), jnp.zeros(3)))

@@ -13,23 +13,18 @@
 //
 // Primitive descriptors are built once per shape and cached; every call
 // allocates its own scratchpad. Calls run one at a time, all on one worker thread
-// (Worker): each already spreads over every core with OpenMP, and XLA issues them
-// from several threads of its own (the online and the target network's forward,
-// the seeds of a vmapped update).
+// (worker.h says why).
 
-#include <condition_variable>
 #include <cstdint>
-#include <deque>
-#include <functional>
-#include <future>
 #include <map>
 #include <memory>
 #include <mutex>
-#include <thread>
+#include <string>
 #include <tuple>
 #include <vector>
 
 #include "oneapi/dnnl/dnnl.hpp"
+#include "worker.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -90,58 +85,6 @@ using Key = std::tuple<int, memory::dims, memory::dims, int, int, int, int>;
 
 std::mutex cache_mu;
 
-// Every convolution runs on this one thread, so only one OpenMP team ever exists. When
-// XLA's own threads called oneDNN directly, each became the master of its own team, and
-// an idle team's threads spun while the other computed (5 vmapped seeds ran at 0.85 ×
-// the same updates in turn; experiments.bench_learner's seed rows).
-class Worker {
- public:
-  Worker() : thread_([this] { Loop(); }) {}
-  ~Worker() {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      stop_ = true;
-    }
-    cv_.notify_all();
-    thread_.join();
-  }
-  // Runs `job` on the worker thread and returns when it is done.
-  void Run(const std::function<void()>& job) {
-    std::promise<void> done;
-    auto finished = done.get_future();
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      jobs_.push_back([&] { job(); done.set_value(); });
-    }
-    cv_.notify_one();
-    finished.wait();
-  }
-
- private:
-  void Loop() {
-    for (;;) {
-      std::function<void()> job;
-      {
-        std::unique_lock<std::mutex> lock(mu_);
-        cv_.wait(lock, [this] { return stop_ || !jobs_.empty(); });
-        if (stop_ && jobs_.empty()) return;
-        job = std::move(jobs_.front());
-        jobs_.pop_front();
-      }
-      job();
-    }
-  }
-  std::mutex mu_;
-  std::condition_variable cv_;
-  std::deque<std::function<void()>> jobs_;
-  bool stop_ = false;
-  std::thread thread_;
-};
-
-Worker& TheWorker() {
-  static Worker* worker = new Worker();  // never destroyed: XLA may call at exit
-  return *worker;
-}
 std::map<Key, std::shared_ptr<Entry>> cache;
 
 memory::desc Act(const memory::dims& d, memory::data_type t) {
@@ -266,7 +209,7 @@ ffi::Error Execute(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer
 ffi::Error Run(int kind, const Geometry& g, ffi::AnyBuffer a, ffi::AnyBuffer b,
                ffi::AnyBuffer out, int64_t bf16_math) {
   ffi::Error result = ffi::Error::Success();
-  TheWorker().Run([&] { result = Execute(kind, g, a, b, out, bf16_math); });
+  sgrl::TheWorker().Run([&] { result = Execute(kind, g, a, b, out, bf16_math); });
   return result;
 }
 
