@@ -1,4 +1,5 @@
-"""The encoder's three conv layers at batch 64, one jit per cell, medians of 9 calls.
+"""The encoder's three conv layers and their pools at batch 64, one jit per cell,
+medians of 9 calls.
 
 For each layer: forward, input gradient and weight gradient (the first layer needs no
 input gradient) under
@@ -8,9 +9,13 @@ input gradient) under
 * oneDNN through XLA's FFI (``sgrl.onednn``, ``impl="onednn"``), fp32 and with bf16
   products (``conv_math="bf16"``, which the refresh uses on the layers where it wins).
 
-Each XLA cell includes the transposes XLA adds around its convolution. The choices in
-``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only past the
-first layer) come from this table (docs/method.md).
+Each XLA cell includes the transposes XLA adds around its convolution. Then each
+layer's pool, ReLU(max_pool 3×3/2(y) + b), undifferentiated and with its VJP, under
+flax (``nn.max_pool``), XLA with sgrl's custom VJP (``pool_bias_relu``) and sgrl's
+native kernels (``dnn_pool_bias_relu``, whose undifferentiated pass is XLA's). The
+choices in ``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
+past the first layer, the native pool where it is built) come from these tables
+(docs/method.md).
 
     python -m experiments.bench_layers
 """
@@ -18,6 +23,7 @@ first layer) come from this table (docs/method.md).
 import statistics
 import time
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,6 +84,29 @@ def main() -> None:
                 args = (x, kernel) if i == 0 else (x, kernel, dy)
                 cells.append(f"{median_ms(jax.jit(fn, compiler_options=opts), *args):.2f}")
             print(f"| {name} | {label} | {' | '.join(cells)} |", flush=True)
+    pools(rng, opts)
+
+
+def flax_pool(y, bias):
+    return jax.nn.relu(nn.max_pool(y, (3, 3), (2, 2)) + bias)
+
+
+def pools(rng, opts) -> None:
+    impls = [("flax nn.max_pool", flax_pool), ("XLA, custom VJP", networks.pool_bias_relu)]
+    if onednn.available():
+        impls.append(("native (sgrl.onednn)", networks.dnn_pool_bias_relu))
+    print("\n| pool input, batch 64 | formulation | forward (ms) | forward + VJP (ms) |")
+    print("|---|---|---|---|")
+    for name, side, _, f, _ in LAYERS:
+        y = jnp.asarray(rng.standard_normal((B, side, side, f), np.float32))
+        bias = jnp.asarray(rng.standard_normal(f, np.float32) * 0.1)
+        g = jnp.asarray(rng.standard_normal(onednn.pool_shape(y.shape), np.float32))
+        for label, pool in impls:
+            vjp = lambda y, b, g, pool=pool: jax.vjp(pool, y, b)[1](g)  # noqa: E731
+            cells = [median_ms(jax.jit(pool, compiler_options=opts), y, bias),
+                     median_ms(jax.jit(vjp, compiler_options=opts), y, bias, g)]
+            print(f"| {name.split()[0]} output, {side}×{side}×{f} | {label} | "
+                  f"{cells[0]:.2f} | {cells[1]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -398,8 +398,10 @@ pool_bias_relu.defvjp(_pool_bias_relu_fwd, lambda split, vjp, g: vjp(g))
 
 def dnn_pool_bias_relu(y: jax.Array, bias: jax.Array) -> jax.Array:
     """``pool_bias_relu`` (not split) as sgrl's native kernels (``sgrl.onednn``):
-    one pass forward, writing the winning tap as an int8 residual, and one backward,
-    each run once per seed under vmap.
+    one pass forward, writing the winning tap as an int8 residual when differentiated,
+    and one backward, each run once per seed under vmap. The values equal
+    ``pool_bias_relu``'s (a max and one add); on ties the gradient goes to the
+    window's first maximum in column-major order.
 
     Args:
       y: f32[B, H, W, F] conv output; bias: f32[F].
@@ -418,11 +420,11 @@ def _dnn_pool(hw: tuple[int, int]):
     bwd = per_seed(lambda g, arg: onednn.pool_bias_relu_grad(g, arg, (g.shape[0], *hw,
                                                                       g.shape[-1])))
 
+    infer = per_seed(onednn.pool_bias_relu_infer)
+
     @jax.custom_vjp
     def pool(y, bias):
-        # Undifferentiated (the target network, the refresh), XLA's one fused nine-tap
-        # pass is the faster one (it writes no residual), and computes the same floats.
-        return pool_bias_relu(y, bias)
+        return infer(y, bias)  # undifferentiated: no residual written
 
     def pool_fwd(y, bias):
         out, arg = fwd(y, bias)

@@ -36,7 +36,8 @@ LIBRARY = NATIVE / "libsgrl_onednn.so"
 _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_onednn_conv_bwd_data": "SgrlOnednnConvBwdData",
              "sgrl_onednn_conv_bwd_weights": "SgrlOnednnConvBwdWeights",
-             "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_bwd": "SgrlPoolBwd"}
+             "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_infer": "SgrlPoolInfer",
+             "sgrl_pool_bwd": "SgrlPoolBwd"}
 
 
 def build(quiet: bool = False) -> Path:
@@ -160,12 +161,20 @@ def pool_bias_relu(y: jax.Array, bias: jax.Array) -> tuple[jax.Array, jax.Array]
 
     Returns:
       out f32[B, Ho, Wo, C], and arg s8[B, Ho, Wo, C]: the winning tap 3·row + column
-      (the first on ties), or −1 where the ReLU cut the window. Not differentiable by
+      (on ties the first column, then the first row), or −1 where the ReLU cut the
+      window. Not differentiable by
       itself: ``sgrl.networks.dnn_pool_bias_relu`` adds the VJP (``pool_bias_relu_grad``).
     """
     out = pool_shape(y.shape)
     return tuple(_call("sgrl_pool_fwd", (jax.ShapeDtypeStruct(out, np.float32),
                                          jax.ShapeDtypeStruct(out, np.int8)), y, bias))
+
+
+def pool_bias_relu_infer(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """``pool_bias_relu``'s out alone (no residual written): for forwards that need no
+    gradient."""
+    return _call("sgrl_pool_infer", jax.ShapeDtypeStruct(pool_shape(y.shape), np.float32),
+                 y, bias)
 
 
 def pool_bias_relu_grad(g: jax.Array, arg: jax.Array,

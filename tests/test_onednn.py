@@ -119,16 +119,17 @@ def test_native_pool_and_its_vjp_equal_flax(shape):
     np.testing.assert_allclose(db, db_ref, rtol=1e-5, atol=1e-4)  # another summation order
     hlo = jax.jit(jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b))))
     assert "sgrl_pool_bwd" in hlo.lower(y, bias).as_text()
+    assert "sgrl_pool_infer" in jax.jit(networks.dnn_pool_bias_relu).lower(y, bias).as_text()
 
 
-def test_native_pool_sends_a_tied_window_to_its_first_maximum():
+def test_native_pool_sends_a_tied_window_to_its_first_maximum_by_column():
     y = jnp.zeros((1, 3, 3, 2)).at[0, 1, 2, 0].set(1.0).at[0, 2, 0, 0].set(1.0)
     dy, db = jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b)), (0, 1))(
         y, jnp.array([0.0, 1.0]))
-    # Channel 0: taps (1, 2) and (2, 0) tie at 1; the first in row-major order wins.
+    # Channel 0: taps (1, 2) and (2, 0) tie at 1; the first in column-major order wins.
     # Channel 1: all nine tie at 0 (+ bias 1); tap (0, 0) wins.
     expected = np.zeros((1, 3, 3, 2), np.float32)
-    expected[0, 1, 2, 0] = expected[0, 0, 0, 1] = 1
+    expected[0, 2, 0, 0] = expected[0, 0, 0, 1] = 1
     np.testing.assert_array_equal(dy, expected)
     np.testing.assert_array_equal(db, [1, 1])
     # All cut by the ReLU: no gradient anywhere.

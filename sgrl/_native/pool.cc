@@ -1,10 +1,12 @@
 // The encoder's 3×3 stride-2 VALID max-pool, fused with its bias and ReLU, as XLA FFI
 // handlers (sgrl/onednn.py, sgrl.networks.dnn_pool_bias_relu):
 //   sgrl_pool_fwd  (y f32[B,H,W,C], bias f32[C]) -> out f32[B,Ho,Wo,C], arg s8[B,Ho,Wo,C]
+//   sgrl_pool_infer (y, bias)                   -> out (no residual: undifferentiated)
 //   sgrl_pool_bwd  (g f32[B,Ho,Wo,C], arg s8)    -> dy f32[B,H,W,C], db f32[C]
 // with out = ReLU(max over the window + bias), Ho = (H − 3) / 2 + 1, and arg the tap
-// (3·row + column, 0..8) that won the window, the first on ties, or −1 where the ReLU
-// cut it (out = 0 has zero gradient, as jax.nn.relu has at 0).
+// (3·row + column, 0..8) that won the window (ties: the first column, then the first
+// row), or −1 where the ReLU cut it (out = 0 has zero gradient, as jax.nn.relu has
+// at 0).
 //
 // XLA ran the same function (sgrl.networks.pool_bias_relu) as four to six fusions
 // with strided slices, interleaving stacks and pads; on the first layer's 52 MB
@@ -51,36 +53,46 @@ ffi::Error CheckShapes(const Shape& s, ffi::Span<const int64_t> out, int64_t bia
 // forward's nine-tap compare-and-select vectorizes over channels.
 #define SGRL_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 
-// One image: out/arg[i, j, :] from the 3×3 window at (2i, 2j) of y. Branch-free, so
-// that the channel loops vectorize (with branches, mispredicted compares made it
-// 25 × slower than XLA's pool).
+// One image: out (and, kArg, arg) [i, j, :] from the 3×3 window at (2i, 2j) of y,
+// separably: the column maxima of rows 2i..2i+2 (one contiguous stream over the W·C
+// row, with the winning row), then the maxima of three adjacent columns. Ties go to
+// the first column, then the first row (column-major order). Branch-free, so that
+// the loops vectorize (with branches, mispredicted compares made a nine-tap version
+// 25 × slower than XLA's pool). `m` and `t` hold one row of W·C.
+template <bool kArg>
 SGRL_CLONES void FwdImage(const Shape& s, const float* y, const float* bias, float* out,
-                          int8_t* arg, float* m, int32_t* t) {
-  const int64_t c = s.c;
+                          int8_t* arg, float* m, float* t) {
+  const int64_t c = s.c, row = s.w * c;
   for (int64_t i = 0; i < s.ho; ++i) {
+    const float* r0 = y + kStride * i * row;
+    const float* r1 = r0 + row;
+    const float* r2 = r1 + row;
+#pragma omp simd
+    for (int64_t x = 0; x < row; ++x) {
+      const bool up1 = r1[x] > r0[x];  // strict: the first maximum wins ties
+      const float m1 = up1 ? r1[x] : r0[x];
+      const bool up2 = r2[x] > m1;
+      m[x] = up2 ? r2[x] : m1;
+      // The winning row as a float: with one element width GCC vectorizes the loop.
+      if (kArg) t[x] = up2 ? 2.0f : (up1 ? 1.0f : 0.0f);
+    }
+    float* o = out + i * s.wo * c;
+    int8_t* a = kArg ? arg + i * s.wo * c : nullptr;
     for (int64_t j = 0; j < s.wo; ++j) {
-      const float* corner = y + ((kStride * i) * s.w + kStride * j) * c;
+      const float* m0 = m + kStride * j * c;
+      const float* t0 = t + kStride * j * c;
 #pragma omp simd
       for (int64_t ch = 0; ch < c; ++ch) {
-        m[ch] = corner[ch];
-        t[ch] = 0;
-      }
-      for (int k = 1; k < kTaps; ++k) {
-        const float* v = corner + ((k / kWindow) * s.w + k % kWindow) * c;
-#pragma omp simd
-        for (int64_t ch = 0; ch < c; ++ch) {
-          const bool up = v[ch] > m[ch];  // strict: the first maximum wins ties
-          m[ch] = up ? v[ch] : m[ch];
-          t[ch] = up ? k : t[ch];
+        const bool up1 = m0[c + ch] > m0[ch];
+        const float v1 = up1 ? m0[c + ch] : m0[ch];
+        const bool up2 = m0[2 * c + ch] > v1;
+        const float z = (up2 ? m0[2 * c + ch] : v1) + bias[ch];
+        o[j * c + ch] = z > 0 ? z : 0.0f;
+        if (kArg) {
+          const float tap1 = up1 ? kWindow * t0[c + ch] + 1 : kWindow * t0[ch];
+          const float tap = up2 ? kWindow * t0[2 * c + ch] + 2 : tap1;
+          a[j * c + ch] = static_cast<int8_t>(z > 0 ? tap : -1.0f);
         }
-      }
-      float* o = out + (i * s.wo + j) * c;
-      int8_t* a = arg + (i * s.wo + j) * c;
-#pragma omp simd
-      for (int64_t ch = 0; ch < c; ++ch) {
-        const float z = m[ch] + bias[ch];
-        o[ch] = z > 0 ? z : 0.0f;
-        a[ch] = static_cast<int8_t>(z > 0 ? t[ch] : -1);
       }
     }
   }
@@ -109,6 +121,26 @@ SGRL_CLONES void BwdImage(const Shape& s, const float* g, const int8_t* arg, flo
   }
 }
 
+// The forward over every image, on the worker's team; arg = nullptr: no residual.
+void Forward(const Shape& s, const float* y, const float* bias, float* out, int8_t* arg) {
+  sgrl::TheWorker().Run([&] {
+#pragma omp parallel
+    {
+      std::vector<float> m(s.w * s.c);
+      std::vector<float> t(s.w * s.c);
+#pragma omp for schedule(static)
+      for (int64_t n = 0; n < s.b; ++n) {
+        const float* yn = y + n * s.h * s.w * s.c;
+        float* on = out + n * s.ho * s.wo * s.c;
+        if (arg)
+          FwdImage<true>(s, yn, bias, on, arg + n * s.ho * s.wo * s.c, m.data(), t.data());
+        else
+          FwdImage<false>(s, yn, bias, on, nullptr, m.data(), t.data());
+      }
+    }
+  });
+}
+
 ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
                ffi::Result<ffi::Buffer<ffi::F32>> out, ffi::Result<ffi::Buffer<ffi::S8>> arg) {
   if (y.dimensions().size() != 4 || bias.dimensions().size() != 1)
@@ -116,21 +148,18 @@ ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
   const Shape s = PoolShape(y.dimensions());
   if (auto err = CheckShapes(s, out->dimensions(), bias.dimensions()[0]); err.failure())
     return err;
-  const float* yp = y.typed_data();
-  const float* bp = bias.typed_data();
-  float* op = out->typed_data();
-  int8_t* ap = arg->typed_data();
-  sgrl::TheWorker().Run([&] {
-#pragma omp parallel
-    {
-      std::vector<float> m(s.c);
-      std::vector<int32_t> t(s.c);
-#pragma omp for schedule(static)
-      for (int64_t n = 0; n < s.b; ++n)
-        FwdImage(s, yp + n * s.h * s.w * s.c, bp, op + n * s.ho * s.wo * s.c,
-                 ap + n * s.ho * s.wo * s.c, m.data(), t.data());
-    }
-  });
+  Forward(s, y.typed_data(), bias.typed_data(), out->typed_data(), arg->typed_data());
+  return ffi::Error::Success();
+}
+
+ffi::Error Infer(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
+                 ffi::Result<ffi::Buffer<ffi::F32>> out) {
+  if (y.dimensions().size() != 4 || bias.dimensions().size() != 1)
+    return ffi::Error::InvalidArgument("sgrl pool: y must have rank 4 and bias rank 1");
+  const Shape s = PoolShape(y.dimensions());
+  if (auto err = CheckShapes(s, out->dimensions(), bias.dimensions()[0]); err.failure())
+    return err;
+  Forward(s, y.typed_data(), bias.typed_data(), out->typed_data(), nullptr);
   return ffi::Error::Success();
 }
 
@@ -167,6 +196,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlPoolFwd, Fwd,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S8>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlPoolInfer, Infer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlPoolBwd, Bwd,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
