@@ -113,12 +113,15 @@ def in_turn_step(cfg, options, rng, memory, seeds: int):
 
 
 def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
-    """FLOPs of one dqn update counted from the layer shapes (2 per multiply-add).
+    """FLOPs of one update counted from the layer shapes (2 per multiply-add).
 
-    Forward on s_t, its backward (weight gradients everywhere, input gradients
-    for all layers but the first), and a forward of the target network on
-    s_{t+n}: each conv/dense costs 2·B·(outputs)·(fan-in) per pass. Pools,
-    ReLUs and the optimizer are not counted (memory-bound, < 1%).
+    dqn: a forward on s_t, its backward (weight gradients everywhere, input gradients
+    for all layers but the first), and a forward of the target network on s_{t+n}:
+    each conv/dense costs 2·B·(outputs)·(fan-in) per pass. ours adds a third forward
+    (φ(s_{t+1}), the TPG direction) and the extractor's matmuls: keys over the N
+    pairs for the online and the target W^k, the B × N scores of both, and the keys'
+    weight gradient. Pools, ReLUs, the top-k and the optimizer are not counted
+    (memory-bound).
     """
     h, w = obs_hw
     layers = []  # (multiply-adds per example, needs input gradient)
@@ -130,7 +133,10 @@ def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
     layers.append((cfg.hidden * cfg.num_actions, True))
     fwd = sum(m for m, _ in layers)
     bwd = sum(m * (2 if dx else 1) for m, dx in layers)
-    return 2.0 * B * (2 * fwd + bwd)
+    if cfg.agent != "ours":
+        return 2.0 * B * (2 * fwd + bwd)
+    extractor = 3 * N_PAIRS * cfg.hidden * cfg.key_dim + 2 * B * N_PAIRS * cfg.key_dim
+    return 2.0 * (B * (3 * fwd + bwd) + extractor)
 
 
 def peak_matmul(n: int = 2048) -> float:
@@ -266,7 +272,8 @@ SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
     ("dqn, seed_vmap=loop", {}, (1, 2, 5)),
     ("ours, seed_vmap=loop", {"agent": "ours"}, (5,)),
     ("ours, seed_vmap=batched", {"agent": "ours", "seed_vmap": "batched"}, (5,)),
-    ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched"}, (2, 5)),
+    ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched", "encoder_impl": "seed"},
+     (2, 5)),
     ("dqn, seed_vmap=batched, encoder=patches",
      {"seed_vmap": "batched", "encoder_impl": "patches"}, (5,)),
     ("dqn, seed_vmap=batched, encoder=lax+custom",
@@ -384,9 +391,12 @@ def main(argv: list[str] | None = None) -> None:
         row(f"top-5 of N={n}, 64 queries × 16: lax.approx_max_k", approx * 1e3, "ms")
     seeds = bench_seeds(rng, memory)
     t_vmap5, t_turn5 = seeds[5]
+    flops_dqn = update_flops(learner.LearnerConfig(agent="dqn", num_actions=A))
     print("\ntargets (ratios from this run):")
     for name, ok, value in [
-        ("ours update ≤ 1.25 × dqn update", t_ours <= 1.25 * t_dqn, t_ours / t_dqn),
+        ("ours update ≤ 1.25 × dqn update (their FLOP ratio: "
+         f"{update_flops(learner.LearnerConfig(agent='ours', num_actions=A)) / flops_dqn:.3f})",
+         t_ours <= 1.25 * t_dqn, t_ours / t_dqn),
         ("dqn update ≥ 50% of peak fp32", achieved >= 0.5 * peak, achieved / peak),
         ("refresh (10k pairs) ≤ 20 ours updates", t_refresh <= 20 * t_ours, t_refresh / t_ours),
         ("5 seeds vmapped ≥ 5 in turn", t_vmap5 <= t_turn5, t_turn5 / t_vmap5),
