@@ -1,5 +1,6 @@
 """The learner: gradient routing, seeds, tracing, jit agreement, target sync, a learning check."""
 
+import dataclasses
 import functools
 
 import chex
@@ -111,9 +112,15 @@ def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
     """Under jax.vmap, the update runs once per seed in one program, so XLA's cost
     analysis counts about the single-seed program's bytes for every seed (here
     1.08×: the per-seed slices and stacks; 1.01× at 80×80). Measured when this test
-    was written: ``seed_vmap="batched"`` gives 1.78× here (2.44× at 80×80)."""
-    update, batch = learner.make_update(CFG), make_batch(np.random.default_rng(7))
-    state = init(jax.random.key(7), CFG, SHAPE)
+    was written: ``seed_vmap="batched"`` gives 1.78× here (2.44× at 80×80).
+
+    On XLA's convolutions and pools: the cost analysis cannot see into FFI calls, so
+    with the native kernels it would count little but the per-seed slices (1.34×
+    here in session 7, of a much smaller total). The seed loop is the same for every
+    encoder."""
+    cfg = dataclasses.replace(CFG, encoder_impl="seed")
+    update, batch = learner.make_update(cfg), make_batch(np.random.default_rng(7))
+    state = init(jax.random.key(7), cfg, SHAPE)
 
     def bytes_accessed(fn, *args):
         cost = jax.jit(fn).lower(*args).compile().cost_analysis()
