@@ -300,14 +300,16 @@ def bench_seeds(rng, memory):
                 f"vmapped/in-turn = {t_turn / t_vmap:.2f}")
             if not over:
                 out[s] = (t_vmap, t_turn)
-    one, temp_one, secs = bytes_per_seed_update(
-        learner.LearnerConfig(agent="dqn", num_actions=A), opts, rng, memory, 0)
-    row("dqn update, bytes accessed per seed: 1 seed", one / 1e9, "GB",
+    # On XLA's convolutions and pools: the cost analysis cannot see into FFI calls.
+    xla = {"agent": "dqn", "num_actions": A, "encoder_impl": "seed"}
+    one, temp_one, secs = bytes_per_seed_update(learner.LearnerConfig(**xla), opts, rng,
+                                                memory, 0)
+    row("dqn update, encoder=seed, bytes accessed per seed: 1 seed", one / 1e9, "GB",
         f"XLA cost analysis; temp {temp_one / 2**20:.0f} MiB; compiled in {secs:.1f} s")
     for mode in ("loop", "batched"):
-        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, seed_vmap=mode)
+        cfg = learner.LearnerConfig(**xla, seed_vmap=mode)
         five, temp_five, secs = bytes_per_seed_update(cfg, opts, rng, memory, 5)
-        row(f"dqn update, bytes accessed per seed: 5 vmapped, seed_vmap={mode}", five / 1e9,
+        row(f"dqn update, encoder=seed, bytes per seed: 5 vmapped, seed_vmap={mode}", five / 1e9,
             "GB", f"{five / one:.2f} × one seed; temp {temp_five / 2**20:.0f} MiB per seed; "
             f"compiled in {secs:.1f} s")
     return out

@@ -521,8 +521,9 @@ class ConvBlock(nn.Module):
         elif conv == "seed":
             y = seed_conv(x, kernel)
         elif conv == "onednn":  # the plain layout: oneDNN runs the one-channel layer well
-            # bf16 products only where oneDNN's bf16 kernels are the faster ones: not
-            # for the one-channel first layer (experiments.bench_layers).
+            # bf16 products on the multi-channel layers only. For the one-channel first
+            # layer oneDNN's bf16 fpmath mode changes nothing: it runs the fp32 kernel
+            # (bitwise-equal outputs, equal times in an interleaved probe, session 7).
             bf16 = self.conv_math == "bf16" and c > 1
             y = (dnn_conv_bf16 if bf16 else dnn_conv)(x, kernel)
         elif conv == "patches":

@@ -21,7 +21,6 @@ False and the encoder's ``impl="auto"`` falls back to XLA's convolutions
 
 import ctypes
 import functools
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -79,11 +78,13 @@ def available() -> bool:
         print(f"sgrl: {LIBRARY.name} is older than {', '.join(stale)}; using XLA's "
               "convolutions (rebuild: python -m sgrl.onednn build)", file=sys.stderr)
         return False
-    # OpenMP threads that sleep when a convolution ends, instead of spinning on the
-    # cores that XLA's own threads need next (libgomp reads this once, when loaded).
-    # With OMP_WAIT_POLICY=active the spinning slowed even an XLA-only update in the
-    # same process 1.6–2 × (probes, docs/method.md). A user's setting wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+    # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
+    # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
+    # of short kernels in a row, ran 1.36–1.38 s against 1.66–1.82 s with
+    # OMP_WAIT_POLICY=passive (session 6's setting), the dqn update 64–66 vs 68–77 ms
+    # (alternating fresh processes, session 7). OMP_WAIT_POLICY=active (endless
+    # spinning) slowed even an XLA-only update in the same process 1.6–2 ×
+    # (docs/method.md). A user's setting is never touched.
     try:
         lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
     except OSError as e:
