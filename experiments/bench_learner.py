@@ -203,12 +203,15 @@ def bench_defaults(rng, memory, peak):
     dqn = learner.LearnerConfig(agent="dqn", num_actions=A)
     ours = learner.LearnerConfig(agent="ours", num_actions=A)
     xla = {"encoder_impl": "seed", "num_actions": A}
+    # Two groups, each interleaved: a training process runs one formulation, and timed
+    # in the same rounds as XLA's (Eigen) programs the oneDNN ones ran up to 25% slower
+    # (session 7: the dqn update at 13.1 updates/s there, 16.1–17.1 in the seed rows).
     times = interleaved({"dqn": update_step(dqn, opts, rng, memory),
-                         "ours": update_step(ours, opts, rng, memory),
-                         "dqn xla": update_step(learner.LearnerConfig(agent="dqn", **xla), opts,
-                                                rng, memory),
-                         "ours xla": update_step(learner.LearnerConfig(agent="ours", **xla), opts,
-                                                 rng, memory)})
+                         "ours": update_step(ours, opts, rng, memory)})
+    times |= interleaved({"dqn xla": update_step(learner.LearnerConfig(agent="dqn", **xla),
+                                                 opts, rng, memory),
+                          "ours xla": update_step(learner.LearnerConfig(agent="ours", **xla),
+                                                  opts, rng, memory)})
     t_dqn, t_ours = times["dqn"], times["ours"]
     impl = learner.encoder(dqn).impl
     row("dqn update (sgrl default)", 1 / t_dqn, "updates/s",
