@@ -141,26 +141,25 @@ void Forward(const Shape& s, const float* y, const float* bias, float* out, int8
   });
 }
 
-ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
-               ffi::Result<ffi::Buffer<ffi::F32>> out, ffi::Result<ffi::Buffer<ffi::S8>> arg) {
+// Checks the operands and runs Forward; arg = nullptr: no residual (sgrl_pool_infer).
+ffi::Error CheckedForward(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias, float* out,
+                          ffi::Span<const int64_t> out_dims, int8_t* arg) {
   if (y.dimensions().size() != 4 || bias.dimensions().size() != 1)
     return ffi::Error::InvalidArgument("sgrl pool: y must have rank 4 and bias rank 1");
   const Shape s = PoolShape(y.dimensions());
-  if (auto err = CheckShapes(s, out->dimensions(), bias.dimensions()[0]); err.failure())
-    return err;
-  Forward(s, y.typed_data(), bias.typed_data(), out->typed_data(), arg->typed_data());
+  if (auto err = CheckShapes(s, out_dims, bias.dimensions()[0]); err.failure()) return err;
+  Forward(s, y.typed_data(), bias.typed_data(), out, arg);
   return ffi::Error::Success();
+}
+
+ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
+               ffi::Result<ffi::Buffer<ffi::F32>> out, ffi::Result<ffi::Buffer<ffi::S8>> arg) {
+  return CheckedForward(y, bias, out->typed_data(), out->dimensions(), arg->typed_data());
 }
 
 ffi::Error Infer(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
                  ffi::Result<ffi::Buffer<ffi::F32>> out) {
-  if (y.dimensions().size() != 4 || bias.dimensions().size() != 1)
-    return ffi::Error::InvalidArgument("sgrl pool: y must have rank 4 and bias rank 1");
-  const Shape s = PoolShape(y.dimensions());
-  if (auto err = CheckShapes(s, out->dimensions(), bias.dimensions()[0]); err.failure())
-    return err;
-  Forward(s, y.typed_data(), bias.typed_data(), out->typed_data(), nullptr);
-  return ffi::Error::Success();
+  return CheckedForward(y, bias, out->typed_data(), out->dimensions(), nullptr);
 }
 
 ffi::Error Bwd(ffi::Buffer<ffi::F32> g, ffi::Buffer<ffi::S8> arg,
