@@ -8,8 +8,9 @@ becomes 39×39 → 19×19 → 9×9×64 before the dense layer.
 Four formulations of the same function share one parameter layout
 (``impl="auto"``, the default, is "onednn" where its library is built, else "seed"):
 
-* ``impl="onednn"``: oneDNN's convolutions as XLA FFI calls (``dnn_conv``,
-  ``sgrl.onednn``), once per seed under vmap like "seed", with the same pool.
+* ``impl="onednn"``: oneDNN's convolutions and sgrl's native pool as XLA FFI calls
+  (``dnn_conv``, ``dnn_pool_bias_relu``, ``sgrl.onednn``), once per seed under vmap
+  like "seed".
 * ``impl="seed"``: XLA's own convolutions (``seed_conv``), whose
   forward, input gradient and weight gradient each run once per seed under
   ``jax.vmap`` (``jax.custom_batching.custom_vmap``), instead of becoming a
@@ -543,12 +544,12 @@ class Encoder(nn.Module):
     Attributes:
       hidden: H, the width of the dense layer (64 in the paper).
       impl: "auto" (default: "onednn" where ``sgrl.onednn.available()``, else
-        "seed"), "onednn" (oneDNN's convolutions through XLA's FFI, once per seed
-        under vmap), "seed" (XLA's convolutions, once per seed under vmap, the
+        "seed"), "onednn" (oneDNN's convolutions and the native pool through XLA's
+        FFI, once per seed under vmap), "seed" (XLA's convolutions, once per seed under vmap, the
         one-channel first layer on the space-to-depth grid when the frame sides are
         even), "patches" (matmul formulation), "conv" (lax.conv + nn.max_pool, the
         reference), or "<conv>+<pool>" with conv in ``CONVS`` and pool in
-        {custom, flax}.
+        ``POOLS``.
       conv_math: "fp32", or "bf16" (oneDNN only: bf16 products, f32 accumulation;
         the learner uses it for the memory refresh, ``LearnerConfig.refresh_math``).
       dtype: compute dtype of the convolutions (parameters stay f32).
