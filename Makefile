@@ -23,8 +23,9 @@ RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
 .PHONY: install test test-fast bench exp expert paper report lint clean
 
-# oneDNN's convolutions for the encoder (sgrl/onednn.py); where they cannot be built
-# (no g++, not Linux x86-64) the build says why and sgrl uses XLA's convolutions.
+# sgrl's native kernels for the encoder, oneDNN's convolutions and the pools
+# (sgrl/onednn.py); where they cannot be built (no g++, not Linux x86-64) the build
+# says why and sgrl uses XLA's convolutions and pools.
 NATIVE := sgrl/_native/libsgrl_onednn.so
 
 install: $(STAMP) $(NATIVE)

@@ -1,4 +1,4 @@
-"""oneDNN convolutions as XLA FFI calls: the encoder's fastest CPU convolutions here.
+"""sgrl's native kernels as XLA FFI calls: oneDNN's convolutions and the encoder's pools.
 
 XLA's CPU convolutions (Eigen) need the weight gradient's operands transposed
 ([C, H, W, B] and [H, W, B, F]). Per layer and pass on this machine they take from
@@ -7,7 +7,10 @@ gradients), transposes included (``python -m experiments.bench_layers``;
 ``results/bench_learner_session6.md``).
 ``sgrl/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
-as three FFI handlers; this module builds, loads and calls them.
+as three FFI handlers, and ``sgrl/_native/pool.cc`` the 3×3/2 max-pool with its bias
+and ReLU (forward with an int8 residual, forward without, backward; docs/method.md,
+"Native pool"); this module builds, loads and calls them. All of them run on one
+worker thread (``sgrl/_native/worker.h``), so one OpenMP team serves them all.
 
 Build (the Makefile does it after installing; needs g++ and the
 ``onednn-devel-cpu-gomp`` wheel, a Linux x86-64 dependency of sgrl)::
