@@ -12,7 +12,7 @@ input gradient) under
 Each XLA cell includes the transposes XLA adds around its convolution. Then each
 layer's pool, ReLU(max_pool 3×3/2(y) + b), undifferentiated and with its VJP, under
 flax (``nn.max_pool``), XLA with sgrl's custom VJP (``pool_bias_relu``) and sgrl's
-native kernels (``dnn_pool_bias_relu``, whose undifferentiated pass is XLA's). The
+native kernels (``dnn_pool_bias_relu``: ``sgrl_pool_infer`` undifferentiated). The
 choices in ``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
 past the first layer, the native pool where it is built) come from these tables
 (docs/method.md).

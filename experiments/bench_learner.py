@@ -396,11 +396,11 @@ def main(argv: list[str] | None = None) -> None:
         row(f"top-5 of N={n}, 64 queries × 16: lax.approx_max_k", approx * 1e3, "ms")
     seeds = bench_seeds(rng, memory)
     t_vmap5, t_turn5 = seeds[5]
-    flops_dqn = update_flops(learner.LearnerConfig(agent="dqn", num_actions=A))
+    flop_ratio = (update_flops(learner.LearnerConfig(agent="ours", num_actions=A))
+                  / update_flops(learner.LearnerConfig(agent="dqn", num_actions=A)))
     print("\ntargets (ratios from this run):")
     for name, ok, value in [
-        ("ours update ≤ 1.25 × dqn update (their FLOP ratio: "
-         f"{update_flops(learner.LearnerConfig(agent='ours', num_actions=A)) / flops_dqn:.3f})",
+        (f"ours update ≤ 1.25 × dqn update (their FLOP ratio: {flop_ratio:.3f})",
          t_ours <= 1.25 * t_dqn, t_ours / t_dqn),
         ("dqn update ≥ 50% of peak fp32", achieved >= 0.5 * peak, achieved / peak),
         ("refresh (10k pairs) ≤ 20 ours updates", t_refresh <= 20 * t_ours, t_refresh / t_ours),

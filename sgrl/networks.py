@@ -417,25 +417,18 @@ def dnn_pool_bias_relu(y: jax.Array, bias: jax.Array) -> jax.Array:
 def _dnn_pool(hw: tuple[int, int]):
     """The custom-VJP pool for frames of height and width ``hw`` (the backward's
     output shape, which the pooled cotangent does not determine)."""
-    fwd = per_seed(onednn.pool_bias_relu)
-    bwd = per_seed(lambda g, arg: onednn.pool_bias_relu_grad(g, arg, (g.shape[0], *hw,
-                                                                      g.shape[-1])))
-
     infer = per_seed(onednn.pool_bias_relu_infer)
+    fwd = per_seed(onednn.pool_bias_relu)  # (out, arg): arg is the residual
+    grad = per_seed(lambda arg, g: onednn.pool_bias_relu_grad(
+        g, arg, (g.shape[0], *hw, g.shape[-1])))
 
     @jax.custom_vjp
     def pool(y, bias):
         return infer(y, bias)  # undifferentiated: no residual written
 
-    def pool_fwd(y, bias):
-        out, arg = fwd(y, bias)
-        return out, arg
-
-    def pool_bwd(arg, g):
-        dy, db = bwd(g, arg)
-        return onednn.vary_like(dy, g), onednn.vary_like(db, g)
-
-    pool.defvjp(pool_fwd, pool_bwd)
+    # The cotangents carry their axis types already: every FFI result varies like its
+    # inputs (onednn._call), and arg varies like y and bias.
+    pool.defvjp(fwd, grad)
     return pool
 
 
@@ -460,8 +453,8 @@ IMPLS = {"seed": ("seed", "custom"), "onednn": ("onednn", "native"),
 
 CONVS = ("seed", "onednn", "patches", "patches_ad", "lax")
 POOLS = ("native", "custom", "flax")
-"""Pools: sgrl's C++ kernel (``dnn_pool_bias_relu``), XLA's custom VJP (``pool_bias_relu``),
-``nn.max_pool``."""
+"""Pools: sgrl's C++ kernel (``dnn_pool_bias_relu``; f32 only, other dtypes take
+"custom"), XLA's custom VJP (``pool_bias_relu``), ``nn.max_pool``."""
 
 
 def resolve_impl(impl: str) -> str:

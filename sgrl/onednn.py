@@ -101,8 +101,8 @@ def available() -> bool:
 
 def _call(name: str, out, *args: jax.Array, **attrs):
     if not available():
-        raise RuntimeError("sgrl's oneDNN convolutions are not built: python -m sgrl.onednn "
-                           "build (or use encoder impl 'seed')")
+        raise RuntimeError("sgrl's native kernels (oneDNN convolutions, pools) are not "
+                           "built: python -m sgrl.onednn build (or use encoder impl 'seed')")
     ys = jax.ffi.ffi_call(name, out, vmap_method="sequential")(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
@@ -133,20 +133,20 @@ def conv(x: jax.Array, kernel: jax.Array, bf16_math: bool = False) -> jax.Array:
     Not differentiable by itself: ``sgrl.networks.dnn_conv`` adds the VJP.
     """
     return _conv_call("fwd", jax.ShapeDtypeStruct((*x.shape[:3], kernel.shape[3]), x.dtype),
-                 x, kernel, bf16_math)
+                      x, kernel, bf16_math)
 
 
 def conv_input_grad(dy: jax.Array, kernel: jax.Array, bf16_math: bool = False) -> jax.Array:
     """∂/∂x of ``conv`` for the output cotangent dy: f32[B, H, W, F] → f32[B, H, W, C]."""
-    return _conv_call("bwd_data", jax.ShapeDtypeStruct((*dy.shape[:3], kernel.shape[2]), dy.dtype),
-                 dy, kernel, bf16_math)
+    out = jax.ShapeDtypeStruct((*dy.shape[:3], kernel.shape[2]), dy.dtype)
+    return _conv_call("bwd_data", out, dy, kernel, bf16_math)
 
 
 def conv_kernel_grad(x: jax.Array, dy: jax.Array, kernel_shape: tuple[int, ...],
                      bf16_math: bool = False) -> jax.Array:
     """∂/∂kernel of ``conv``: Σ over batch and positions, f32[kh, kw, C, F]."""
     return _conv_call("bwd_weights", jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
-                 x, dy, bf16_math)
+                      x, dy, bf16_math)
 
 
 def pool_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -166,8 +166,8 @@ def pool_bias_relu(y: jax.Array, bias: jax.Array) -> tuple[jax.Array, jax.Array]
     Returns:
       out f32[B, Ho, Wo, C], and arg s8[B, Ho, Wo, C]: the winning tap 3·row + column
       (on ties the first column, then the first row), or −1 where the ReLU cut the
-      window. Not differentiable by
-      itself: ``sgrl.networks.dnn_pool_bias_relu`` adds the VJP (``pool_bias_relu_grad``).
+      window. Not differentiable by itself: ``sgrl.networks.dnn_pool_bias_relu`` adds
+      the VJP (``pool_bias_relu_grad``).
     """
     out = pool_shape(y.shape)
     return tuple(_call("sgrl_pool_fwd", (jax.ShapeDtypeStruct(out, np.float32),

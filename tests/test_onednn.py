@@ -117,8 +117,8 @@ def test_native_pool_and_its_vjp_equal_flax(shape):
     (dy, db), (dy_ref, db_ref) = vjp(g), vjp_ref(g)
     np.testing.assert_array_equal(dy, dy_ref)  # one g per window tap: exact sums of ≤ 4
     np.testing.assert_allclose(db, db_ref, rtol=1e-5, atol=1e-4)  # another summation order
-    hlo = jax.jit(jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b))))
-    assert "sgrl_pool_bwd" in hlo.lower(y, bias).as_text()
+    grad = jax.jit(jax.grad(lambda y, b: jnp.sum(networks.dnn_pool_bias_relu(y, b))))
+    assert "sgrl_pool_bwd" in grad.lower(y, bias).as_text()
     assert "sgrl_pool_infer" in jax.jit(networks.dnn_pool_bias_relu).lower(y, bias).as_text()
 
 
