@@ -272,8 +272,9 @@ def bytes_per_seed_update(cfg, options, rng, memory,
 
 
 SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
-    ("dqn, seed_vmap=loop", {}, (1, 2, 5)),
-    ("ours, seed_vmap=loop", {"agent": "ours"}, (5,)),
+    ("dqn, seed_vmap=auto", {}, (1, 2, 5)),
+    ("dqn, seed_vmap=loop", {"seed_vmap": "loop"}, (5,)),
+    ("ours, seed_vmap=auto", {"agent": "ours"}, (5,)),
     ("ours, seed_vmap=batched", {"agent": "ours", "seed_vmap": "batched"}, (5,)),
     ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched", "encoder_impl": "seed"},
      (2, 5)),
@@ -287,13 +288,15 @@ SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
 def bench_seeds(rng, memory):
     """Seed-updates/s for S = 1, 2, 5 vmapped vs in turn; returns {S: (vmap, turn)}.
 
-    The returned times are sgrl's default (dqn, ``seed_vmap="loop"``); the other
-    rows are the formulations it was chosen over.
+    The returned times are sgrl's default (dqn, ``seed_vmap="auto"``: "map" on the
+    native kernels, "loop" on XLA's); the other rows are the formulations it was
+    chosen over.
     """
     opts = learner.compiler_options("update")
     out = {}
     for label, over, seeds in SEED_VARIANTS:
         cfg = learner.LearnerConfig(**{"agent": "dqn", "num_actions": A, **over})
+        label = label.replace("auto", f"auto ({learner.seed_vmap(cfg)})")
         for s in seeds:
             times = interleaved({"vmap": update_step(cfg, opts, rng, memory, seeds=s),
                                  "turn": in_turn_step(cfg, opts, rng, memory, s)})

@@ -118,11 +118,14 @@ class LearnerConfig:
     bf16 products, f32 accumulation, ~3e-3 relative error in φ) or "auto" (bf16 where
     the refresh runs on oneDNN). The cache is a snapshot that is already stale between
     refreshes; bf16 makes the refresh fit the 20-update budget (docs/method.md)."""
-    seed_vmap: str = "loop"
-    """How ``jax.vmap(update)`` runs: "loop" (the whole update once per seed, unrolled
-    in one program: ``networks.per_seed``) or "batched" (vmap traced through the
-    update, convolutions per seed as ``encoder_impl`` says). Same numbers; "loop"
-    moves 2.4× fewer bytes per seed on CPU (docs/method.md)."""
+    seed_vmap: str = "auto"
+    """How ``jax.vmap(update)`` runs: "map" (the whole update once per seed, one
+    ``lax.map`` body: buffers reused across seeds), "loop" (the same, unrolled in one
+    program: ``networks.per_seed``), "batched" (vmap traced through the update,
+    convolutions per seed as ``encoder_impl`` says) or "auto" ("map" on the native
+    kernels, "loop" on XLA's convolutions, which run ~50× slower inside a loop
+    body). Same numbers; "loop" moves 2.4× fewer bytes per seed than "batched" on
+    CPU, and "map" runs 5 seeds ~5% faster than "loop" (docs/method.md)."""
 
 
 class Batch(NamedTuple):
@@ -164,6 +167,18 @@ def refresh_math(cfg: LearnerConfig) -> str:
     if cfg.refresh_math != "auto":
         return cfg.refresh_math
     return "bf16" if networks.resolve_impl(cfg.encoder_impl) == "onednn" else "fp32"
+
+
+SEED_VMAPS = ("auto", "map", "loop", "batched")
+
+
+def seed_vmap(cfg: LearnerConfig) -> str:
+    """``cfg.seed_vmap`` with "auto" resolved: "map" on the native kernels, else "loop"."""
+    if cfg.seed_vmap not in SEED_VMAPS:
+        raise ValueError(f"seed_vmap must be one of {SEED_VMAPS}, not {cfg.seed_vmap!r}")
+    if cfg.seed_vmap != "auto":
+        return cfg.seed_vmap
+    return "map" if networks.resolve_impl(cfg.encoder_impl) == "onednn" else "loop"
 
 
 def _head(cfg: LearnerConfig):
@@ -305,11 +320,10 @@ def make_update(cfg: LearnerConfig):
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              step=step), metrics
 
-    if cfg.seed_vmap == "loop":
-        return networks.per_seed(update)
-    if cfg.seed_vmap != "batched":
-        raise ValueError(f"seed_vmap must be 'loop' or 'batched', not {cfg.seed_vmap!r}")
-    return update
+    mode = seed_vmap(cfg)
+    if mode == "batched":
+        return update
+    return networks.per_seed(update, sequential=mode == "map")
 
 
 def make_act(cfg: LearnerConfig):

@@ -77,8 +77,8 @@ def _lax_conv(x, kernel):
     return lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=_DIMS)
 
 
-def per_seed(f, fold: bool = False):
-    """Wraps ``f`` so that ``jax.vmap`` runs it once per vmapped index (unrolled).
+def per_seed(f, fold: bool = False, sequential: bool = False):
+    """Wraps ``f`` so that ``jax.vmap`` runs it once per vmapped index.
 
     Arguments and results may be pytrees (typed PRNG keys included); unbatched
     arguments are shared by every index, and every result comes back stacked.
@@ -88,6 +88,12 @@ def per_seed(f, fold: bool = False):
     the same rule for the whole update (docs/method.md has the measurements).
     With ``fold``, a vmap that batches only the first argument folds the vmapped
     axis into that argument's leading axis instead (one big call, not a loop).
+
+    The indices are unrolled in one program by default. With ``sequential`` they
+    run as one ``lax.map`` body instead: the program holds one copy of ``f``, so
+    its buffers are reused from one index to the next. That is the faster form for
+    the whole update on the native kernels, and ~50× slower on XLA's own
+    convolutions, which lose their fast path inside a loop body (docs/method.md).
     """
 
     @functools.wraps(f)
@@ -112,6 +118,12 @@ def per_seed(f, fold: bool = False):
                 x = data[0]
                 ys = body(x.reshape(-1, *x.shape[2:]), *data[1:])
                 return [y.reshape(axis_size, -1, *y.shape[1:]) for y in ys], [True] * len(ys)
+            if sequential:
+                def one(xs):  # xs: this index's slice of every batched argument
+                    it = iter(xs)
+                    return body(*[next(it) if b else d for d, b in zip(data, in_batched)])
+                ys = jax.lax.map(one, [d for d, b in zip(data, in_batched) if b])
+                return list(ys), [True] * len(ys)
             per_index = [body(*[d[i] if b else d for d, b in zip(data, in_batched, strict=True)])
                          for i in range(axis_size)]
             ys = [jnp.stack(y) for y in zip(*per_index, strict=True)]

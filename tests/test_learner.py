@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgrl import learner, subgoals
+from sgrl import learner, onednn, subgoals
 from sgrl.learner import Batch, LearnerConfig
 
 SHAPE = (16, 16, 1)  # small frames keep compiles short; the layers are the paper's
@@ -81,15 +81,20 @@ def test_gradient_routing(memory):
     assert not _leaves_zero(tpg["extractor"]["w_v"])
 
 
-def test_vmap_over_three_seeds_equals_three_single_seed_updates(memory, jit_update):
-    state = _seed_states()
+@pytest.mark.parametrize("mode", ["auto", "loop"])
+def test_vmap_over_three_seeds_equals_three_single_seed_updates(memory, jit_update, mode):
+    """"auto" is "map" where the native kernels are built (and "loop" elsewhere)."""
+    # Fresh containers (the test edits them) and fresh keys: slicing a key consumes it.
+    state = jax.tree.map(lambda x: x, _seed_states())
+    state = state.replace(key=jax.random.split(jax.random.key(2), 3))
     # Per-seed hyperparameters are traced state: give each seed its own lr and γ.
     state.opt_state.hyperparams["learning_rate"] = jnp.array([1e-3, 3e-4, 1e-4])
     state.hparams["gamma"] = jnp.array([0.99, 0.9, 0.5])
     mem = subgoals.broadcast_seeds(memory, 3)
     mem = mem.replace(mask=mem.mask.at[1, ::2].set(False))
     batch = make_batch(np.random.default_rng(2), lead=(3,))
-    vmapped = jax.jit(jax.vmap(learner.make_update(CFG), (0, 0, subgoals.seed_axes(mem))))
+    cfg = dataclasses.replace(CFG, seed_vmap=mode)
+    vmapped = jax.jit(jax.vmap(learner.make_update(cfg), (0, 0, subgoals.seed_axes(mem))))
     new, metrics = vmapped(state, batch, mem)
     for s in range(3):
         pick = lambda x, s=s: x[s]  # noqa: E731
@@ -106,6 +111,32 @@ def test_different_seed_keys_give_different_params():
     for leaf in jax.tree.leaves(states.params):
         if float(jnp.abs(leaf).max()) > 0:  # biases start at zero everywhere
             assert not np.allclose(leaf[0], leaf[1]) and not np.allclose(leaf[1], leaf[2])
+
+
+@pytest.mark.skipif(not onednn.available(), reason="seed_vmap='map' is for the native kernels")
+def test_seed_map_reuses_one_seeds_buffers(memory):
+    """seed_vmap="map" runs the seeds as one lax.map body, so the 3-seed program needs
+    about one seed's temporary buffers; the unrolled "loop" needs one set per seed."""
+    # Shapes only (compiles, runs nothing; no key is used twice).
+    spec = lambda tree, lead=(): jax.tree.map(  # noqa: E731
+        lambda x: jax.ShapeDtypeStruct((*lead, *x.shape), x.dtype), tree)
+    state = jax.eval_shape(lambda k: learner.init(k, CFG, SHAPE), jax.random.key(7))
+    batch, mem = make_batch(np.random.default_rng(7)), subgoals.broadcast_seeds(memory, 3)
+
+    def temp(fn, *args):
+        return jax.jit(fn).lower(*args).compile().memory_analysis().temp_size_in_bytes
+    one = temp(learner.make_update(CFG), state, spec(batch), memory)
+    seeds = {}
+    for mode in ("map", "loop"):
+        update = learner.make_update(dataclasses.replace(CFG, seed_vmap=mode))
+        seeds[mode] = temp(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
+                           spec(state, (3,)), spec(batch, (3,)), mem)
+    assert seeds["map"] <= 1.5 * one < seeds["loop"], (one, seeds)
+
+
+def test_seed_vmap_must_be_known():
+    with pytest.raises(ValueError, match="seed_vmap must be one of"):
+        learner.make_update(dataclasses.replace(CFG, seed_vmap="scan"))
 
 
 def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
