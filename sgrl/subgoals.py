@@ -122,10 +122,10 @@ def refresh(encoder_params: Any, memory: Memory, *, encoder: Encoder | None = No
     return memory.replace(cache=jax.lax.stop_gradient(cache))
 
 
-def keys(extractor_params: Any, memory: Memory) -> jax.Array:
-    """k_i = W^k φ(ŝ_i) for every pair: f32[N, K]."""
-    phi = jax.lax.stop_gradient(memory.cache)[memory.pairs[:, 0]]  # [N, H]
-    return phi @ extractor_params["w_k"]
+def keys(extractor_params: Any, memory: Memory, idx: jax.Array | None = None) -> jax.Array:
+    """k_i = W^k φ(ŝ_i) for the pairs ``idx`` (all by default): f32[len, K]."""
+    pairs = memory.pairs if idx is None else memory.pairs[idx]
+    return jax.lax.stop_gradient(memory.cache)[pairs[:, 0]] @ extractor_params["w_k"]
 
 
 def values(extractor_params: Any, memory: Memory, idx: jax.Array | None = None) -> jax.Array:
@@ -168,8 +168,14 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
       f32[k] softmax weights (0 for masked picks), "scores" f32[k], "g_norm" f32[].
     """
     query = phi @ extractor_params["w_k"]  # [K]
-    top, idx = top_k_masked(keys(extractor_params, memory) @ query, memory.mask, k)
-    valid = top > -jnp.inf
+    # The exact top-k over all N scores chooses the pairs; the chosen k scores are then
+    # recomputed from their own keys. Same values, and the gradient of a top-k is
+    # the selection, so it is the same gradient too, but it flows through k keys,
+    # not a dense [N] cotangent and two N-sized matmuls (~2 ms of the update).
+    _, idx = top_k_masked(jax.lax.stop_gradient(keys(extractor_params, memory) @ query),
+                          memory.mask, k)
+    valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
+    top = jnp.where(valid, keys(extractor_params, memory, idx) @ query, -jnp.inf)
     # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so
     # an all-masked memory yields α = 0 and g = 0 instead of NaN.
     logits = jnp.where(valid, top, jnp.finfo(top.dtype).min)

@@ -77,6 +77,35 @@ def _extract_grad(params, phi, mem):
     return jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(params, phi)
 
 
+def _dense_extract(params, phi, mem, k=5):
+    """The extractor as first written: g from the top-k *values* of all N scores (the
+    gradient flows back through a dense [N] cotangent and every key)."""
+    scores = subgoals.keys(params, mem) @ (phi @ params["w_k"])
+    top, idx = subgoals.top_k_masked(scores, mem.mask, k)
+    valid = top > -jnp.inf
+    weights = jax.nn.softmax(jnp.where(valid, top, jnp.finfo(top.dtype).min)) * valid
+    g, _ = subgoals.safe_normalize(jax.nn.relu(weights @ subgoals.values(params, mem, idx)))
+    return g
+
+
+@pytest.mark.parametrize("drop", [0.0, 0.5])
+def test_recomputed_top_k_scores_give_the_dense_gradient(drop):
+    rng = np.random.default_rng(5)
+    mem = _memory(rng, 3000, mask=rng.random(3000) >= drop)
+    params = subgoals.init_extractor(jax.random.key(5))
+    phi = jnp.asarray(rng.random(64, np.float32))
+    weight = jnp.arange(1.0, 9.0)
+
+    def loss(extract):
+        return lambda p, phi: jnp.sum(extract(p, phi) * weight)
+    ours = jax.jit(jax.value_and_grad(loss(lambda p, phi: subgoals.extract(p, phi, mem)[0]),
+                                      (0, 1)))(params, phi)
+    dense = jax.jit(jax.value_and_grad(loss(lambda p, phi: _dense_extract(p, phi, mem)),
+                                       (0, 1)))(params, phi)
+    assert float(jnp.abs(dense[1][0]["w_k"]).max()) > 0
+    chex.assert_trees_all_close(ours, dense, rtol=1e-5, atol=1e-6)
+
+
 def test_all_pairs_masked_gives_zero_not_nan():
     rng = np.random.default_rng(0)
     mem = _memory(rng, 20, mask=np.zeros(20, bool))
