@@ -444,6 +444,52 @@ def _dnn_pool(hw: tuple[int, int]):
     return pool
 
 
+def dnn_conv1_pool(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``dnn_pool_bias_relu(dnn_conv(x, kernel), bias)`` for a one-channel input, fused
+    (``sgrl.onednn.conv1_pool_bias_relu``): each image's convolution is pooled from
+    a per-thread buffer, so the first layer's output never goes to memory. The
+    backward is the unfused one: ``sgrl_pool_bwd``, then oneDNN's weight (and input)
+    gradient. Each part runs once per seed under vmap.
+
+    Args:
+      x: f32[B, H, W, 1]; kernel: f32[k, k, 1, F] with F a multiple of 16
+        (``onednn.conv1_pool_ok``); bias: f32[F].
+
+    Returns:
+      f32[B, (H−3)//2+1, (W−3)//2+1, F].
+    """
+    return _conv1_pool(x, kernel, bias)
+
+
+def _conv1_pool_grad(x, kernel, arg, g):
+    dy, db = onednn.pool_bias_relu_grad(g, arg, (*x.shape[:3], kernel.shape[-1]))
+    return (onednn.conv_input_grad(dy, kernel), onednn.conv_kernel_grad(x, dy, kernel.shape),
+            db)
+
+
+_conv1_pool_infer = per_seed(onednn.conv1_pool_bias_relu_infer, fold=True)
+_conv1_pool_fwd = per_seed(onednn.conv1_pool_bias_relu, fold=True)  # (out, arg)
+_conv1_pool_bwd = per_seed(_conv1_pool_grad)
+
+
+@jax.custom_vjp
+def _conv1_pool(x, kernel, bias):
+    return _conv1_pool_infer(x, kernel, bias)  # undifferentiated: no residual written
+
+
+def _conv1_pool_vjp_fwd(x, kernel, bias):
+    out, arg = _conv1_pool_fwd(x, kernel, bias)
+    return out, (x, kernel, arg)
+
+
+def _conv1_pool_vjp_bwd(res, g):
+    x, kernel, arg = res
+    return _conv1_pool_bwd(x, kernel, arg, g)  # XLA drops dx where nothing reads it
+
+
+_conv1_pool.defvjp(_conv1_pool_vjp_fwd, _conv1_pool_vjp_bwd)
+
+
 def max_pool(x: jax.Array) -> jax.Array:
     """3×3 stride-2 VALID max-pool as two separable 1-D pools with a cheap VJP.
 
@@ -521,6 +567,11 @@ class ConvBlock(nn.Module):
             # with a single input channel (experiments.bench_layers); the pool reads that
             # layout.
             return pool_bias_relu(seed_conv(space_to_depth(x), s2d_kernel(kernel)), bias, True)
+        if (conv == "onednn" and pool == "native" and x.dtype == jnp.float32
+                and onednn.conv1_pool_ok(x.shape, kernel.shape)):
+            # The one-channel first layer fused with its pool (bf16 math is a no-op
+            # there, below).
+            return dnn_conv1_pool(x, kernel, bias)
         if conv == "lax":
             y = lax.conv_general_dilated(
                 x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))

@@ -39,7 +39,8 @@ _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_onednn_conv_bwd_data": "SgrlOnednnConvBwdData",
              "sgrl_onednn_conv_bwd_weights": "SgrlOnednnConvBwdWeights",
              "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_infer": "SgrlPoolInfer",
-             "sgrl_pool_bwd": "SgrlPoolBwd"}
+             "sgrl_pool_bwd": "SgrlPoolBwd", "sgrl_conv1_pool_fwd": "SgrlConv1PoolFwd",
+             "sgrl_conv1_pool_infer": "SgrlConv1PoolInfer"}
 
 
 def build(quiet: bool = False) -> Path:
@@ -187,6 +188,45 @@ def pool_bias_relu_grad(g: jax.Array, arg: jax.Array,
     return tuple(_call("sgrl_pool_bwd", (jax.ShapeDtypeStruct(tuple(y_shape), np.float32),
                                          jax.ShapeDtypeStruct(y_shape[-1:], np.float32)),
                        g, arg))
+
+
+def conv1_pool_bias_relu(x: jax.Array, kernel: jax.Array,
+                         bias: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``pool_bias_relu(conv(x, kernel), bias)`` fused, for a one-channel input: the
+    convolution's output is pooled image by image and never written out.
+
+    Args:
+      x: f32[B, H, W, 1]; kernel: f32[k, k, 1, C] with C a multiple of 16; bias: f32[C].
+
+    Returns:
+      (out, arg) as ``pool_bias_relu`` returns them.
+    """
+    out = _conv1_pool_shape(x, kernel)
+    return tuple(_call("sgrl_conv1_pool_fwd", (jax.ShapeDtypeStruct(out, np.float32),
+                                               jax.ShapeDtypeStruct(out, np.int8)),
+                       x, kernel, bias))
+
+
+def conv1_pool_bias_relu_infer(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``conv1_pool_bias_relu``'s out alone (no residual written)."""
+    return _call("sgrl_conv1_pool_infer",
+                 jax.ShapeDtypeStruct(_conv1_pool_shape(x, kernel), np.float32), x, kernel, bias)
+
+
+def conv1_pool_ok(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...]) -> bool:
+    """Whether the fused first block takes these shapes: a one-channel NHWC input, a
+    square [k, k, 1, C] kernel with C a multiple of 16, frames of at least 3×3."""
+    return (len(x_shape) == 4 and x_shape[-1] == 1 and min(x_shape[1:3]) >= 3
+            and len(kernel_shape) == 4 and kernel_shape[0] == kernel_shape[1]
+            and kernel_shape[2] == 1 and kernel_shape[3] % 16 == 0)
+
+
+def _conv1_pool_shape(x: jax.Array, kernel: jax.Array) -> tuple[int, ...]:
+    if not conv1_pool_ok(x.shape, kernel.shape):
+        raise ValueError(f"the fused first block needs x [B,H,W,1] (H, W ≥ 3) and a kernel "
+                         f"[k,k,1,C] with C a multiple of 16, got x {x.shape}, kernel "
+                         f"{kernel.shape}: use conv and pool_bias_relu instead")
+    return pool_shape((*x.shape[:3], kernel.shape[3]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -115,8 +115,10 @@ def test_different_seed_keys_give_different_params():
 
 @pytest.mark.skipif(not onednn.available(), reason="seed_vmap='map' is for the native kernels")
 def test_seed_map_reuses_one_seeds_buffers(memory):
-    """seed_vmap="map" runs the seeds as one lax.map body, so the 3-seed program needs
-    about one seed's temporary buffers; the unrolled "loop" needs one set per seed."""
+    """seed_vmap="map" runs the seeds as one lax.map body, so the 3-seed program reuses
+    one seed's temporary buffers (plus the stacked per-seed inputs and results: 1.8×
+    one seed's at these 16×16 frames when written); the unrolled "loop" needs one
+    set per seed (4.6×)."""
     # Shapes only (compiles, runs nothing; no key is used twice).
     spec = lambda tree, lead=(): jax.tree.map(  # noqa: E731
         lambda x: jax.ShapeDtypeStruct((*lead, *x.shape), x.dtype), tree)
@@ -131,7 +133,7 @@ def test_seed_map_reuses_one_seeds_buffers(memory):
         update = learner.make_update(dataclasses.replace(CFG, seed_vmap=mode))
         seeds[mode] = temp(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
                            spec(state, (3,)), spec(batch, (3,)), mem)
-    assert seeds["map"] <= 1.5 * one < seeds["loop"], (one, seeds)
+    assert seeds["map"] < 2 * one and seeds["loop"] > 3 * one, (one, seeds)
 
 
 def test_seed_vmap_must_be_known():

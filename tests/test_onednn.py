@@ -154,3 +154,69 @@ def test_native_pool_bad_operands_get_an_error_that_names_them():
         jax.block_until_ready(onednn.pool_bias_relu(jnp.zeros((1, 2, 8, 4)), jnp.zeros(4)))
     with pytest.raises(Exception, match="shapes do not match"):
         jax.block_until_ready(onednn.pool_bias_relu(jnp.zeros((1, 8, 8, 4)), jnp.zeros(3)))
+
+
+FUSED = [(3, 80, 80, 5, 32), (2, 17, 13, 3, 16), (2, 12, 10, 5, 48), (1, 9, 11, 1, 64)]
+"""(B, H, W, k, F): the paper's first layer (its own unrolled instance) and the generic
+loop (other k, other F, odd frame sides)."""
+
+
+@pytest.mark.parametrize("b,h,w,k,f", FUSED)
+def test_fused_first_block_and_its_vjp_equal_lax_conv_then_flax_pool(b, h, w, k, f):
+    x = jax.random.uniform(jax.random.key(12), (b, h, w, 1))  # frames / 255
+    kernel = 0.3 * jax.random.normal(jax.random.key(13), (k, k, 1, f))
+    bias = 0.2 * jax.random.normal(jax.random.key(14), (f,)) - 0.1  # some windows cut
+    out, vjp = jax.jit(partial(jax.vjp, networks.dnn_conv1_pool))(x, kernel, bias)
+    ref_fn = lambda x, k, b: flax_pool_bias_relu(  # noqa: E731
+        jax.lax.conv_general_dilated(x, k, (1, 1), "SAME", precision="highest",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC")), b)
+    ref, vjp_ref = jax.vjp(ref_fn, x, kernel, bias)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+    assert 0 < float(jnp.mean(out == 0)) < 1
+    g = jax.random.normal(jax.random.key(15), ref.shape)
+    for got, want in zip(vjp(g), vjp_ref(g), strict=True):  # dx, dkernel, dbias
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    grad = jax.jit(jax.grad(lambda *a: jnp.sum(networks.dnn_conv1_pool(*a)), (1, 2)))
+    hlo = grad.lower(x, kernel, bias).as_text()
+    assert "sgrl_conv1_pool_fwd" in hlo and "sgrl_pool_bwd" in hlo
+    assert "sgrl_onednn_conv_fwd" not in hlo  # the convolution's output is never written
+    infer = jax.jit(networks.dnn_conv1_pool).lower(x, kernel, bias).as_text()
+    assert "sgrl_conv1_pool_infer" in infer and "sgrl_conv1_pool_fwd" not in infer
+
+
+def test_the_encoder_runs_its_first_block_fused_and_the_others_unfused():
+    enc = networks.Encoder(impl="onednn")
+    obs = jnp.zeros((2, 80, 80, 1), jnp.uint8)
+    params = enc.init(jax.random.key(0), obs)
+    hlo = jax.jit(enc.apply).lower(params, obs).as_text()
+    assert hlo.count('@sgrl_conv1_pool_infer(') == 1
+    assert hlo.count('@sgrl_onednn_conv_fwd(') == 2 and hlo.count('@sgrl_pool_infer(') == 2
+    # A first layer the fused kernel does not take (F = 8) runs unfused, and equally.
+    enc8 = networks.Encoder(impl="onednn", channels=(8, 32, 64))
+    params8 = enc8.init(jax.random.key(0), obs)
+    assert "sgrl_conv1_pool" not in jax.jit(enc8.apply).lower(params8, obs).as_text()
+    obs = jax.random.randint(jax.random.key(1), (2, 80, 80, 1), 0, 256).astype(jnp.uint8)
+    np.testing.assert_allclose(enc.apply(params, obs),
+                               networks.Encoder(impl="conv").apply(params, obs),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_fused_first_block_under_vmap_equals_each_seed():
+    x = jax.random.uniform(jax.random.key(16), (3, 2, 12, 12, 1))
+    kernel = 0.3 * jax.random.normal(jax.random.key(17), (3, 5, 5, 1, 32))
+    bias = 0.1 * jax.random.normal(jax.random.key(18), (3, 32))
+    loss = lambda *a: jnp.sum(networks.dnn_conv1_pool(*a) ** 2)  # noqa: E731
+    grads = jax.jit(jax.vmap(jax.grad(loss, (1, 2))))(x, kernel, bias)
+    for s in range(3):
+        chex.assert_trees_all_close(jax.tree.map(lambda a, s=s: a[s], grads),
+                                    jax.grad(loss, (1, 2))(x[s], kernel[s], bias[s]),
+                                    rtol=1e-6, atol=1e-6)
+
+
+def test_fused_first_block_bad_operands_get_an_error_that_names_them():
+    with pytest.raises(ValueError, match="multiple of 16"):
+        onednn.conv1_pool_bias_relu(jnp.zeros((1, 8, 8, 1)), jnp.zeros((5, 5, 1, 8)),
+                                    jnp.zeros(8))
+    with pytest.raises(ValueError, match=r"x \[B,H,W,1\]"):
+        onednn.conv1_pool_bias_relu_infer(jnp.zeros((1, 8, 8, 2)), jnp.zeros((5, 5, 2, 16)),
+                                          jnp.zeros(16))

@@ -15,9 +15,20 @@
 // with the channel loop innermost (vectorized). Images are spread over the one
 // OpenMP team on sgrl's worker thread (worker.h); db sums per image and then over
 // images in order, so the result does not depend on the thread count.
+//
+// The encoder's first block, whose convolution has one input channel, also runs
+// fused with its pool:
+//   sgrl_conv1_pool_fwd   (x f32[B,H,W,1], w f32[k,k,1,C], bias) -> out, arg
+//   sgrl_conv1_pool_infer (x, w, bias)                          -> out
+// out = ReLU(max_pool(conv_SAME(x, w)) + bias), arg as above, with C a multiple of
+// 16. Each image's convolution is computed into a per-thread buffer (in L2) and
+// pooled from there, so the first layer's output (52 MB at batch 64, 80×80×32)
+// never goes to memory: oneDNN took ~8 ms to write it and the pool 2.5 ms to read
+// it back (the backward still uses sgrl_pool_bwd and oneDNN's weight gradient).
 
 #include <algorithm>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #include "worker.h"
@@ -33,12 +44,14 @@ struct Shape {
   int64_t b, h, w, c, ho, wo;
 };
 
-Shape PoolShape(ffi::Span<const int64_t> in) {
-  Shape s{in[0], in[1], in[2], in[3], 0, 0};
+Shape PoolShape(int64_t b, int64_t h, int64_t w, int64_t c) {
+  Shape s{b, h, w, c, 0, 0};
   s.ho = (s.h - kWindow) / kStride + 1;
   s.wo = (s.w - kWindow) / kStride + 1;
   return s;
 }
+
+Shape PoolShape(ffi::Span<const int64_t> in) { return PoolShape(in[0], in[1], in[2], in[3]); }
 
 ffi::Error CheckShapes(const Shape& s, ffi::Span<const int64_t> out, int64_t bias) {
   if (s.h < kWindow || s.w < kWindow)
@@ -121,6 +134,99 @@ SGRL_CLONES void BwdImage(const Shape& s, const float* g, const int8_t* arg, flo
   }
 }
 
+// 16 floats: GCC lowers the arithmetic to one AVX-512 register, two AVX2 or four SSE
+// registers in the clones below (unaligned: aligned(4)).
+typedef float V16 __attribute__((vector_size(64), aligned(4)));
+constexpr int kLanes = 16;
+
+// kP output pixels × kG·16 channels starting at y, summed over the k·k taps in
+// row-major order from the padded rows at p: kP·kG independent FMA chains, held in
+// registers. Each tap loads kG weight vectors and broadcasts kP inputs from memory.
+template <int kP, int kG, int kK>
+__attribute__((always_inline)) inline void ConvBlock1(const float* p, int64_t wp, int64_t k,
+                                                      const float* w, int64_t c, float* y) {
+  const int64_t kk = kK ? kK : k;  // kK > 0: the kernel size, known to the compiler
+  V16 acc[kP][kG];
+#pragma GCC unroll 16
+  for (int q = 0; q < kP; ++q)
+#pragma GCC unroll 4
+    for (int g = 0; g < kG; ++g) acc[q][g] = V16{};
+  for (int64_t dy = 0; dy < kk; ++dy) {
+    for (int64_t dx = 0; dx < kk; ++dx) {
+      const float* row = p + dy * wp + dx;
+      // Opaque to GCC: otherwise it slides the scalars row[q] through registers from
+      // one tap to the next, and the register broadcasts that costs compete with the
+      // FMAs for a port (1.3× slower); this way each FMA broadcasts from memory.
+      asm("" : "+r"(row));
+      V16 wv[kG];
+#pragma GCC unroll 4
+      for (int g = 0; g < kG; ++g)
+        wv[g] = *reinterpret_cast<const V16*>(w + (dy * kk + dx) * c + g * kLanes);
+#pragma GCC unroll 16
+      for (int q = 0; q < kP; ++q)
+#pragma GCC unroll 4
+        for (int g = 0; g < kG; ++g) acc[q][g] += row[q] * wv[g];
+    }
+  }
+#pragma GCC unroll 16
+  for (int q = 0; q < kP; ++q)
+#pragma GCC unroll 4
+    for (int g = 0; g < kG; ++g) *reinterpret_cast<V16*>(y + q * c + g * kLanes) = acc[q][g];
+}
+
+// One output row's channels [g·16, (g + kG)·16): blocks of 16 / kG pixels, then one
+// pixel at a time.
+template <int kG, int kK>
+__attribute__((always_inline)) inline void ConvRow1(const float* pr, int64_t wp, int64_t k,
+                                                    const float* w, int64_t c, int64_t width,
+                                                    float* yr) {
+  constexpr int kP = 16 / kG;  // 16 accumulators
+  int64_t x0 = 0;
+  for (; x0 + kP <= width; x0 += kP) ConvBlock1<kP, kG, kK>(pr + x0, wp, k, w, c, yr + x0 * c);
+  for (; x0 < width; ++x0) ConvBlock1<1, kG, kK>(pr + x0, wp, k, w, c, yr + x0 * c);
+}
+
+// One image's SAME convolution with one input channel: y[H, W, C] from x[H, W] and
+// w[k, k, C]. p holds x zero-padded to (H + k − 1) × (W + k − 1). The paper's layer
+// (k = 5, C = 32) has its own instance: all 32 channels per block, 25 taps unrolled.
+SGRL_CLONES void ConvImage1(const Shape& s, int64_t k, const float* x, const float* w, float* y,
+                            float* p) {
+  const int64_t c = s.c, lo = (k - 1) / 2, wp = s.w + k - 1;
+  std::fill(p, p + (s.h + k - 1) * wp, 0.0f);
+  for (int64_t r = 0; r < s.h; ++r) std::copy(x + r * s.w, x + (r + 1) * s.w, p + (r + lo) * wp + lo);
+  for (int64_t r = 0; r < s.h; ++r) {
+    const float* pr = p + r * wp;
+    float* yr = y + r * s.w * c;
+    if (k == 5 && c == 32) {
+      ConvRow1<2, 5>(pr, wp, k, w, c, s.w, yr);
+    } else {
+      for (int64_t g = 0; g < c; g += kLanes) ConvRow1<1, 0>(pr, wp, k, w + g, c, s.w, yr + g);
+    }
+  }
+}
+
+// The first block over every image (conv into a per-thread buffer, then the pool), on
+// the worker's team; arg = nullptr: no residual.
+void FusedForward(const Shape& s, int64_t k, const float* x, const float* w, const float* bias,
+                  float* out, int8_t* arg) {
+  sgrl::TheWorker().Run([&] {
+#pragma omp parallel
+    {
+      std::vector<float> y(s.h * s.w * s.c), p((s.h + k - 1) * (s.w + k - 1));
+      std::vector<float> m(s.w * s.c), t(s.w * s.c);
+#pragma omp for schedule(static)
+      for (int64_t n = 0; n < s.b; ++n) {
+        ConvImage1(s, k, x + n * s.h * s.w, w, y.data(), p.data());
+        float* on = out + n * s.ho * s.wo * s.c;
+        if (arg)
+          FwdImage<true>(s, y.data(), bias, on, arg + n * s.ho * s.wo * s.c, m.data(), t.data());
+        else
+          FwdImage<false>(s, y.data(), bias, on, nullptr, m.data(), t.data());
+      }
+    }
+  });
+}
+
 // The forward over every image, on the worker's team; arg = nullptr: no residual.
 void Forward(const Shape& s, const float* y, const float* bias, float* out, int8_t* arg) {
   sgrl::TheWorker().Run([&] {
@@ -150,6 +256,34 @@ ffi::Error CheckedForward(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias, f
   if (auto err = CheckShapes(s, out_dims, bias.dimensions()[0]); err.failure()) return err;
   Forward(s, y.typed_data(), bias.typed_data(), out, arg);
   return ffi::Error::Success();
+}
+
+// Checks the first block's operands and runs FusedForward (arg = nullptr: infer).
+ffi::Error CheckedFused(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                        ffi::Buffer<ffi::F32> bias, float* out, ffi::Span<const int64_t> out_dims,
+                        int8_t* arg) {
+  const auto xd = x.dimensions(), wd = w.dimensions();
+  if (xd.size() != 4 || xd[3] != 1 || wd.size() != 4 || wd[0] != wd[1] || wd[2] != 1 ||
+      bias.dimensions().size() != 1)
+    return ffi::Error::InvalidArgument(
+        "sgrl conv1 pool: x must be [B,H,W,1], w [k,k,1,C] and bias [C]");
+  if (wd[3] % kLanes != 0)
+    return ffi::Error::InvalidArgument("sgrl conv1 pool: C must be a multiple of 16");
+  const Shape s = PoolShape(xd[0], xd[1], xd[2], wd[3]);
+  if (auto err = CheckShapes(s, out_dims, bias.dimensions()[0]); err.failure()) return err;
+  FusedForward(s, wd[0], x.typed_data(), w.typed_data(), bias.typed_data(), out, arg);
+  return ffi::Error::Success();
+}
+
+ffi::Error FusedFwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Buffer<ffi::F32> bias,
+                    ffi::Result<ffi::Buffer<ffi::F32>> out,
+                    ffi::Result<ffi::Buffer<ffi::S8>> arg) {
+  return CheckedFused(x, w, bias, out->typed_data(), out->dimensions(), arg->typed_data());
+}
+
+ffi::Error FusedInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                      ffi::Buffer<ffi::F32> bias, ffi::Result<ffi::Buffer<ffi::F32>> out) {
+  return CheckedFused(x, w, bias, out->typed_data(), out->dimensions(), nullptr);
 }
 
 ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
@@ -205,4 +339,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlPoolBwd, Bwd,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S8>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlConv1PoolFwd, FusedFwd,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S8>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlConv1PoolInfer, FusedInfer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
