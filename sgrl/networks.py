@@ -447,9 +447,10 @@ def _dnn_pool(hw: tuple[int, int]):
 def dnn_conv1_pool(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """``dnn_pool_bias_relu(dnn_conv(x, kernel), bias)`` for a one-channel input, fused
     (``sgrl.onednn.conv1_pool_bias_relu``): each image's convolution is pooled from
-    a per-thread buffer, so the first layer's output never goes to memory. The
-    backward is the unfused one: ``sgrl_pool_bwd``, then oneDNN's weight (and input)
-    gradient. Each part runs once per seed under vmap.
+    a per-thread buffer, so the first layer's output never goes to memory, and the
+    backward keeps that output's cotangent per image in the same way (kernel and bias
+    gradients; the input gradient is the unfused pool backward and oneDNN's, which
+    XLA drops where nothing reads it). Each part runs once per seed under vmap.
 
     Args:
       x: f32[B, H, W, 1]; kernel: f32[k, k, 1, F] with F a multiple of 16
@@ -462,9 +463,11 @@ def dnn_conv1_pool(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Arra
 
 
 def _conv1_pool_grad(x, kernel, arg, g):
-    dy, db = onednn.pool_bias_relu_grad(g, arg, (*x.shape[:3], kernel.shape[-1]))
-    return (onednn.conv_input_grad(dy, kernel), onednn.conv_kernel_grad(x, dy, kernel.shape),
-            db)
+    dkernel, dbias = onednn.conv1_pool_bias_relu_grad(x, arg, g, kernel.shape)
+    # The input gradient, unfused; nothing reads it in sgrl (x is the frames), and XLA
+    # drops a result nobody reads.
+    dy, _ = onednn.pool_bias_relu_grad(g, arg, (*x.shape[:3], kernel.shape[-1]))
+    return onednn.conv_input_grad(dy, kernel), dkernel, dbias
 
 
 _conv1_pool_infer = per_seed(onednn.conv1_pool_bias_relu_infer, fold=True)
@@ -484,7 +487,7 @@ def _conv1_pool_vjp_fwd(x, kernel, bias):
 
 def _conv1_pool_vjp_bwd(res, g):
     x, kernel, arg = res
-    return _conv1_pool_bwd(x, kernel, arg, g)  # XLA drops dx where nothing reads it
+    return _conv1_pool_bwd(x, kernel, arg, g)
 
 
 _conv1_pool.defvjp(_conv1_pool_vjp_fwd, _conv1_pool_vjp_bwd)

@@ -40,7 +40,8 @@ _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_onednn_conv_bwd_weights": "SgrlOnednnConvBwdWeights",
              "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_infer": "SgrlPoolInfer",
              "sgrl_pool_bwd": "SgrlPoolBwd", "sgrl_conv1_pool_fwd": "SgrlConv1PoolFwd",
-             "sgrl_conv1_pool_infer": "SgrlConv1PoolInfer"}
+             "sgrl_conv1_pool_infer": "SgrlConv1PoolInfer",
+             "sgrl_conv1_pool_bwd": "SgrlConv1PoolBwd"}
 
 
 def build(quiet: bool = False) -> Path:
@@ -211,6 +212,17 @@ def conv1_pool_bias_relu_infer(x: jax.Array, kernel: jax.Array, bias: jax.Array)
     """``conv1_pool_bias_relu``'s out alone (no residual written)."""
     return _call("sgrl_conv1_pool_infer",
                  jax.ShapeDtypeStruct(_conv1_pool_shape(x, kernel), np.float32), x, kernel, bias)
+
+
+def conv1_pool_bias_relu_grad(x: jax.Array, arg: jax.Array, g: jax.Array,
+                              kernel_shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+    """The VJP of ``conv1_pool_bias_relu`` for the kernel and the bias: (dkernel
+    f32[kernel_shape], dbias f32[C]), from x, the residual arg and the cotangent g."""
+    if not conv1_pool_ok(x.shape, tuple(kernel_shape)):
+        _conv1_pool_shape(x, jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32))  # raises
+    return tuple(_call("sgrl_conv1_pool_bwd",
+                       (jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
+                        jax.ShapeDtypeStruct(tuple(kernel_shape[-1:]), np.float32)), x, arg, g))
 
 
 def conv1_pool_ok(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...]) -> bool:

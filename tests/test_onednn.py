@@ -178,7 +178,10 @@ def test_fused_first_block_and_its_vjp_equal_lax_conv_then_flax_pool(b, h, w, k,
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
     grad = jax.jit(jax.grad(lambda *a: jnp.sum(networks.dnn_conv1_pool(*a)), (1, 2)))
     hlo = grad.lower(x, kernel, bias).as_text()
-    assert "sgrl_conv1_pool_fwd" in hlo and "sgrl_pool_bwd" in hlo
+    assert "sgrl_conv1_pool_fwd" in hlo and "sgrl_conv1_pool_bwd" in hlo
+    # Nor the unfused pool backward (it serves only the input gradient, unasked here):
+    # XLA drops it when it compiles.
+    assert "sgrl_pool_bwd" not in grad.lower(x, kernel, bias).compile().as_text()
     assert "sgrl_onednn_conv_fwd" not in hlo  # the convolution's output is never written
     infer = jax.jit(networks.dnn_conv1_pool).lower(x, kernel, bias).as_text()
     assert "sgrl_conv1_pool_infer" in infer and "sgrl_conv1_pool_fwd" not in infer

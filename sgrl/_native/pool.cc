@@ -20,11 +20,13 @@
 // fused with its pool:
 //   sgrl_conv1_pool_fwd   (x f32[B,H,W,1], w f32[k,k,1,C], bias) -> out, arg
 //   sgrl_conv1_pool_infer (x, w, bias)                          -> out
+//   sgrl_conv1_pool_bwd   (x, arg, g)                  -> dw f32[k,k,1,C], db f32[C]
 // out = ReLU(max_pool(conv_SAME(x, w)) + bias), arg as above, with C a multiple of
 // 16. Each image's convolution is computed into a per-thread buffer (in L2) and
 // pooled from there, so the first layer's output (52 MB at batch 64, 80×80×32)
 // never goes to memory: oneDNN took ~8 ms to write it and the pool 2.5 ms to read
-// it back (the backward still uses sgrl_pool_bwd and oneDNN's weight gradient).
+// it back. The backward likewise keeps each image's cotangent of that output in a
+// per-thread buffer between the pool's backward and the weight gradient.
 
 #include <algorithm>
 #include <cstdint>
@@ -189,11 +191,16 @@ __attribute__((always_inline)) inline void ConvRow1(const float* pr, int64_t wp,
 // One image's SAME convolution with one input channel: y[H, W, C] from x[H, W] and
 // w[k, k, C]. p holds x zero-padded to (H + k − 1) × (W + k − 1). The paper's layer
 // (k = 5, C = 32) has its own instance: all 32 channels per block, 25 taps unrolled.
-SGRL_CLONES void ConvImage1(const Shape& s, int64_t k, const float* x, const float* w, float* y,
-                            float* p) {
-  const int64_t c = s.c, lo = (k - 1) / 2, wp = s.w + k - 1;
+void Pad1(const Shape& s, int64_t k, const float* x, float* p) {
+  const int64_t lo = (k - 1) / 2, wp = s.w + k - 1;
   std::fill(p, p + (s.h + k - 1) * wp, 0.0f);
   for (int64_t r = 0; r < s.h; ++r) std::copy(x + r * s.w, x + (r + 1) * s.w, p + (r + lo) * wp + lo);
+}
+
+SGRL_CLONES void ConvImage1(const Shape& s, int64_t k, const float* x, const float* w, float* y,
+                            float* p) {
+  const int64_t c = s.c, wp = s.w + k - 1;
+  Pad1(s, k, x, p);
   for (int64_t r = 0; r < s.h; ++r) {
     const float* pr = p + r * wp;
     float* yr = y + r * s.w * c;
@@ -203,6 +210,51 @@ SGRL_CLONES void ConvImage1(const Shape& s, int64_t k, const float* x, const flo
       for (int64_t g = 0; g < c; g += kLanes) ConvRow1<1, 0>(pr, wp, k, w + g, c, s.w, yr + g);
     }
   }
+}
+
+// One image's weight gradient of that convolution: dw[dy, dx, :] = Σ over output
+// pixels (r, x) of p[r + dy, x + dx] · d[r, x, :], with p the padded input and d[H, W, C]
+// the output cotangent, summed in pixel order. The paper's layer (k = 5, C = 32) keeps
+// one kernel row's 5 taps × 32 channels in 10 registers over all pixels, loading each
+// cotangent vector once per kernel row; other shapes take a plain loop per tap.
+SGRL_CLONES void WgradImage1(const Shape& s, int64_t k, const float* p, const float* d,
+                             float* dw) {
+  const int64_t c = s.c, wp = s.w + k - 1;
+  if (k == 5 && c == 32) {
+    constexpr int kK = 5, kG = 2;
+    for (int64_t dy = 0; dy < kK; ++dy) {
+      V16 acc[kK][kG];
+#pragma GCC unroll 8
+      for (int t = 0; t < kK; ++t)
+        for (int g = 0; g < kG; ++g) acc[t][g] = V16{};
+      for (int64_t r = 0; r < s.h; ++r) {
+        const float* pr = p + (r + dy) * wp;
+        const float* dr = d + r * s.w * c;
+        for (int64_t x = 0; x < s.w; ++x) {
+          const float* px = pr + x;
+          asm("" : "+r"(px));  // broadcasts from memory, as in ConvBlock1
+          V16 dv[kG];
+          for (int g = 0; g < kG; ++g) dv[g] = *reinterpret_cast<const V16*>(dr + x * c + g * kLanes);
+#pragma GCC unroll 8
+          for (int t = 0; t < kK; ++t)
+            for (int g = 0; g < kG; ++g) acc[t][g] += px[t] * dv[g];
+        }
+      }
+      for (int t = 0; t < kK; ++t)
+        for (int g = 0; g < kG; ++g)
+          *reinterpret_cast<V16*>(dw + (dy * kK + t) * c + g * kLanes) = acc[t][g];
+    }
+    return;
+  }
+  for (int64_t dy = 0; dy < k; ++dy)
+    for (int64_t dx = 0; dx < k; ++dx)
+      for (int64_t g = 0; g < c; g += kLanes) {
+        V16 acc = {};
+        for (int64_t r = 0; r < s.h; ++r)
+          for (int64_t x = 0; x < s.w; ++x)
+            acc += p[(r + dy) * wp + x + dx] * *reinterpret_cast<const V16*>(d + (r * s.w + x) * c + g);
+        *reinterpret_cast<V16*>(dw + (dy * k + dx) * c + g) = acc;
+      }
 }
 
 // The first block over every image (conv into a per-thread buffer, then the pool), on
@@ -286,6 +338,46 @@ ffi::Error FusedInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
   return CheckedFused(x, w, bias, out->typed_data(), out->dimensions(), nullptr);
 }
 
+// The first block's backward for the kernel and the bias: per image, the pool's
+// backward into a per-thread cotangent buffer (in L2), then that image's weight
+// gradient; both are summed over the images in order (thread-count independent).
+ffi::Error FusedBwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S8> arg, ffi::Buffer<ffi::F32> g,
+                    ffi::Result<ffi::Buffer<ffi::F32>> dw, ffi::Result<ffi::Buffer<ffi::F32>> db) {
+  const auto xd = x.dimensions(), wd = dw->dimensions();
+  if (xd.size() != 4 || xd[3] != 1 || wd.size() != 4 || wd[0] != wd[1] || wd[2] != 1 ||
+      wd[3] % kLanes != 0)
+    return ffi::Error::InvalidArgument(
+        "sgrl conv1 pool bwd: x must be [B,H,W,1] and dw [k,k,1,C] with C a multiple of 16");
+  const Shape s = PoolShape(xd[0], xd[1], xd[2], wd[3]);
+  if (auto err = CheckShapes(s, g.dimensions(), db->dimensions()[0]); err.failure()) return err;
+  if (arg.element_count() != g.element_count())
+    return ffi::Error::InvalidArgument("sgrl conv1 pool bwd: arg must have g's shape");
+  const int64_t k = wd[0], taps = k * k * s.c, in = s.h * s.w, pooled = s.ho * s.wo * s.c;
+  std::vector<float> per_image_dw(s.b * taps), per_image_db(s.b * s.c);
+  sgrl::TheWorker().Run([&] {
+#pragma omp parallel
+    {
+      std::vector<float> dy(in * s.c), p((s.h + k - 1) * (s.w + k - 1));
+#pragma omp for schedule(static)
+      for (int64_t n = 0; n < s.b; ++n) {
+        BwdImage(s, g.typed_data() + n * pooled, arg.typed_data() + n * pooled, dy.data(),
+                 per_image_db.data() + n * s.c);
+        Pad1(s, k, x.typed_data() + n * in, p.data());
+        WgradImage1(s, k, p.data(), dy.data(), per_image_dw.data() + n * taps);
+      }
+    }
+  });
+  float* dwp = dw->typed_data();
+  float* dbp = db->typed_data();
+  std::fill(dwp, dwp + taps, 0.0f);
+  std::fill(dbp, dbp + s.c, 0.0f);
+  for (int64_t n = 0; n < s.b; ++n) {  // in image order: the same sums for any thread count
+    for (int64_t i = 0; i < taps; ++i) dwp[i] += per_image_dw[n * taps + i];
+    for (int64_t ch = 0; ch < s.c; ++ch) dbp[ch] += per_image_db[n * s.c + ch];
+  }
+  return ffi::Error::Success();
+}
+
 ffi::Error Fwd(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias,
                ffi::Result<ffi::Buffer<ffi::F32>> out, ffi::Result<ffi::Buffer<ffi::S8>> arg) {
   return CheckedForward(y, bias, out->typed_data(), out->dimensions(), arg->typed_data());
@@ -352,4 +444,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlConv1PoolInfer, FusedInfer,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgrlConv1PoolBwd, FusedBwd,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S8>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
