@@ -15,7 +15,8 @@ flax (``nn.max_pool``), XLA with sgrl's custom VJP (``pool_bias_relu``) and sgrl
 native kernels (``dnn_pool_bias_relu``: ``sgrl_pool_infer`` undifferentiated). The
 choices in ``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
 past the first layer, the native pool where it is built) come from these tables
-(docs/method.md).
+(docs/method.md). Last, the first block (conv, bias, ReLU, pool) unfused and fused
+(``networks.dnn_conv1_pool``).
 
     python -m experiments.bench_layers
 """
@@ -85,6 +86,32 @@ def main() -> None:
                 cells.append(f"{median_ms(jax.jit(fn, compiler_options=opts), *args):.2f}")
             print(f"| {name} | {label} | {' | '.join(cells)} |", flush=True)
     pools(rng, opts)
+    first_block(rng, opts)
+
+
+def first_block(rng, opts) -> None:
+    """The first block, ReLU(pool(conv(x)) + b), unfused (oneDNN's conv, then the native
+    pool) and fused (``networks.dnn_conv1_pool``), interleaved over 3 rounds:
+    undifferentiated, and forward + VJP for the kernel and bias (what the update needs)."""
+    if not onednn.available():
+        return
+    x = jnp.asarray(rng.random((B, 80, 80, 1), np.float32))
+    kernel = jnp.asarray(rng.standard_normal((5, 5, 1, 32), np.float32) * 0.2)
+    bias = jnp.asarray(rng.standard_normal(32, np.float32) * 0.1)
+    g = jnp.asarray(rng.standard_normal((B, 39, 39, 32), np.float32))
+    blocks = {"oneDNN conv + native pool":
+              lambda x, k, b: networks.dnn_pool_bias_relu(networks.dnn_conv(x, k), b),
+              "fused (sgrl_conv1_pool_*)": networks.dnn_conv1_pool}
+    cells = {label: ([], []) for label in blocks}
+    for _ in range(3):
+        for label, block in blocks.items():
+            vjp = lambda x, k, b, g, f=block: jax.vjp(lambda k, b: f(x, k, b), k, b)[1](g)  # noqa: E731
+            cells[label][0].append(median_ms(jax.jit(block, compiler_options=opts), x, kernel, bias))
+            cells[label][1].append(median_ms(jax.jit(vjp, compiler_options=opts), x, kernel, bias, g))
+    print("\n| first block 5×5×1→32 + pool, 80×80, batch 64 | forward (ms) | forward + VJP (ms) |")
+    print("|---|---|---|")
+    for label, (fwd, vjp) in cells.items():
+        print(f"| {label} | {statistics.median(fwd):.2f} | {statistics.median(vjp):.2f} |")
 
 
 def flax_pool(y, bias):
