@@ -115,15 +115,15 @@ def test_different_seed_keys_give_different_params():
 
 @pytest.mark.skipif(not onednn.available(), reason="seed_vmap='map' is for the native kernels")
 def test_seed_map_reuses_one_seeds_buffers(memory):
-    """seed_vmap="map" runs the seeds as one lax.map body, so the 3-seed program reuses
-    one seed's temporary buffers (plus the stacked per-seed inputs and results: 1.8×
-    one seed's at these 16×16 frames when written); the unrolled "loop" needs one
-    set per seed (4.6×)."""
+    """seed_vmap="map" runs the seeds as one lax.map body, so its temporary buffers do
+    not grow with the seed count (446 kB at S = 2 and 4 when written, one seed 202 kB:
+    the rest is the stacked inputs and results); the unrolled "loop" adds one seed's
+    worth per seed (467 → 1,147 kB)."""
     # Shapes only (compiles, runs nothing; no key is used twice).
     spec = lambda tree, lead=(): jax.tree.map(  # noqa: E731
         lambda x: jax.ShapeDtypeStruct((*lead, *x.shape), x.dtype), tree)
     state = jax.eval_shape(lambda k: learner.init(k, CFG, SHAPE), jax.random.key(7))
-    batch, mem = make_batch(np.random.default_rng(7)), subgoals.broadcast_seeds(memory, 3)
+    batch = make_batch(np.random.default_rng(7))
 
     def temp(fn, *args):
         return jax.jit(fn).lower(*args).compile().memory_analysis().temp_size_in_bytes
@@ -131,9 +131,12 @@ def test_seed_map_reuses_one_seeds_buffers(memory):
     seeds = {}
     for mode in ("map", "loop"):
         update = learner.make_update(dataclasses.replace(CFG, seed_vmap=mode))
-        seeds[mode] = temp(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
-                           spec(state, (3,)), spec(batch, (3,)), mem)
-    assert seeds["map"] < 2 * one and seeds["loop"] > 3 * one, (one, seeds)
+        for s in (2, 4):
+            mem = subgoals.broadcast_seeds(memory, s)
+            seeds[mode, s] = temp(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
+                                  spec(state, (s,)), spec(batch, (s,)), mem)
+    assert seeds["map", 4] <= 1.05 * seeds["map", 2], seeds
+    assert seeds["loop", 4] - seeds["loop", 2] > 1.5 * one, (one, seeds)
 
 
 def test_seed_vmap_must_be_known():
