@@ -119,9 +119,9 @@ def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
     for all layers but the first), and a forward of the target network on s_{t+n}:
     each conv/dense costs 2·B·(outputs)·(fan-in) per pass. ours adds a third forward
     (φ(s_{t+1}), the TPG direction) and the extractor's matmuls: keys over the N
-    pairs for the online and the target W^k, the B × N scores of both, and the keys'
-    weight gradient. Pools, ReLUs, the top-k and the optimizer are not counted
-    (memory-bound).
+    pairs for the online and the target W^k, and the B × N scores of both (the
+    gradient flows through the k chosen keys only: negligible). Pools, ReLUs, the
+    top-k and the optimizer are not counted (memory-bound).
     """
     h, w = obs_hw
     layers = []  # (multiply-adds per example, needs input gradient)
@@ -135,7 +135,7 @@ def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
     bwd = sum(m * (2 if dx else 1) for m, dx in layers)
     if cfg.agent != "ours":
         return 2.0 * B * (2 * fwd + bwd)
-    extractor = 3 * N_PAIRS * cfg.hidden * cfg.key_dim + 2 * B * N_PAIRS * cfg.key_dim
+    extractor = 2 * N_PAIRS * cfg.hidden * cfg.key_dim + 2 * B * N_PAIRS * cfg.key_dim
     return 2.0 * (B * (3 * fwd + bwd) + extractor)
 
 

@@ -9,7 +9,9 @@ gradients), transposes included (``python -m experiments.bench_layers``;
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
 as three FFI handlers, and ``sgrl/_native/pool.cc`` the 3×3/2 max-pool with its bias
 and ReLU (forward with an int8 residual, forward without, backward; docs/method.md,
-"Native pool"); this module builds, loads and calls them. All of them run on one
+"Native pool") and the encoder's one-channel first block, convolution and pool fused
+(the same three passes, kernel and bias gradients; "Fused first block"); this module
+builds, loads and calls them. All of them run on one
 worker thread (``sgrl/_native/worker.h``), so one OpenMP team serves them all.
 
 Build (the Makefile does it after installing; needs g++ and the
