@@ -102,12 +102,15 @@ def first_block(rng, opts) -> None:
     blocks = {"oneDNN conv + native pool":
               lambda x, k, b: networks.dnn_pool_bias_relu(networks.dnn_conv(x, k), b),
               "fused (sgrl_conv1_pool_*)": networks.dnn_conv1_pool}
+    fns = {}
+    for label, block in blocks.items():
+        vjp = lambda x, k, b, g, f=block: jax.vjp(lambda k, b: f(x, k, b), k, b)[1](g)  # noqa: E731
+        fns[label] = (jax.jit(block, compiler_options=opts), jax.jit(vjp, compiler_options=opts))
     cells = {label: ([], []) for label in blocks}
     for _ in range(3):
-        for label, block in blocks.items():
-            vjp = lambda x, k, b, g, f=block: jax.vjp(lambda k, b: f(x, k, b), k, b)[1](g)  # noqa: E731
-            cells[label][0].append(median_ms(jax.jit(block, compiler_options=opts), x, kernel, bias))
-            cells[label][1].append(median_ms(jax.jit(vjp, compiler_options=opts), x, kernel, bias, g))
+        for label, (fwd, vjp) in fns.items():
+            cells[label][0].append(median_ms(fwd, x, kernel, bias))
+            cells[label][1].append(median_ms(vjp, x, kernel, bias, g))
     print("\n| first block 5×5×1→32 + pool, 80×80, batch 64 | forward (ms) | forward + VJP (ms) |")
     print("|---|---|---|")
     for label, (fwd, vjp) in cells.items():

@@ -125,7 +125,8 @@ class LearnerConfig:
     convolutions per seed as ``encoder_impl`` says) or "auto" ("map" on the native
     kernels, "loop" on XLA's convolutions, which run ~50× slower inside a loop
     body). Same numbers; "loop" moves 2.4× fewer bytes per seed than "batched" on
-    CPU, and "map" runs 5 seeds ~5% faster than "loop" (docs/method.md)."""
+    CPU, and "map" needs one seed's temporary buffers for any S and ran 5 dqn seeds
+    0–11% faster than "loop" (docs/method.md)."""
 
 
 class Batch(NamedTuple):

@@ -121,8 +121,9 @@ def per_seed(f, fold: bool = False, sequential: bool = False):
             if sequential:
                 def one(xs):  # xs: this index's slice of every batched argument
                     it = iter(xs)
-                    return body(*[next(it) if b else d for d, b in zip(data, in_batched)])
-                ys = jax.lax.map(one, [d for d, b in zip(data, in_batched) if b])
+                    return body(*[next(it) if b else d
+                                  for d, b in zip(data, in_batched, strict=True)])
+                ys = jax.lax.map(one, [d for d, b in zip(data, in_batched, strict=True) if b])
                 return list(ys), [True] * len(ys)
             per_index = [body(*[d[i] if b else d for d, b in zip(data, in_batched, strict=True)])
                          for i in range(axis_size)]

@@ -220,8 +220,7 @@ def conv1_pool_bias_relu_grad(x: jax.Array, arg: jax.Array, g: jax.Array,
                               kernel_shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
     """The VJP of ``conv1_pool_bias_relu`` for the kernel and the bias: (dkernel
     f32[kernel_shape], dbias f32[C]), from x, the residual arg and the cotangent g."""
-    if not conv1_pool_ok(x.shape, tuple(kernel_shape)):
-        _conv1_pool_shape(x, jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32))  # raises
+    _conv1_pool_shape(x, jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32))  # validates
     return tuple(_call("sgrl_conv1_pool_bwd",
                        (jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
                         jax.ShapeDtypeStruct(tuple(kernel_shape[-1:]), np.float32)), x, arg, g))

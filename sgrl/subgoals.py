@@ -171,7 +171,7 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     # The exact top-k over all N scores chooses the pairs; the chosen k scores are then
     # recomputed from their own keys. Same values, and the gradient of a top-k is
     # the selection, so it is the same gradient too, but it flows through k keys,
-    # not a dense [N] cotangent and two N-sized matmuls (~2 ms of the update).
+    # not a dense [N] cotangent and two N-sized matmuls (ours' update 81 → 74 ms).
     _, idx = top_k_masked(jax.lax.stop_gradient(keys(extractor_params, memory) @ query),
                           memory.mask, k)
     valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
