@@ -137,8 +137,9 @@ SGRL_CLONES void BwdImage(const Shape& s, const float* g, const int8_t* arg, flo
 }
 
 // 16 floats: GCC lowers the arithmetic to one AVX-512 register, two AVX2 or four SSE
-// registers in the clones below (unaligned: aligned(4)).
-typedef float V16 __attribute__((vector_size(64), aligned(4)));
+// registers in the clones below (unaligned: aligned(4); it reads float buffers:
+// may_alias).
+typedef float V16 __attribute__((vector_size(64), aligned(4), may_alias));
 constexpr int kLanes = 16;
 
 // kP output pixels × kG·16 channels starting at y, summed over the k·k taps in
