@@ -274,6 +274,9 @@ def bytes_per_seed_update(cfg, options, rng, memory,
 SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
     ("dqn, seed_vmap=auto", {}, (1, 2, 5)),
     ("dqn, seed_vmap=loop", {"seed_vmap": "loop"}, (5,)),
+    # Why "auto" keeps "loop" on XLA's convolutions: in a loop body they lose their fast
+    # path (~50× slower; this row takes ~2 minutes).
+    ("dqn, seed_vmap=map, encoder=seed", {"seed_vmap": "map", "encoder_impl": "seed"}, (2,)),
     ("ours, seed_vmap=auto", {"agent": "ours"}, (5,)),
     ("ours, seed_vmap=batched", {"agent": "ours", "seed_vmap": "batched"}, (5,)),
     ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched", "encoder_impl": "seed"},

@@ -163,11 +163,16 @@ def encoder(cfg: LearnerConfig, impl: str | None = None, conv_math: str = "fp32"
                    conv_math=conv_math)
 
 
+def _native(cfg: LearnerConfig) -> bool:
+    """Whether the update's encoder runs sgrl's native kernels (what "auto" choices ask)."""
+    return networks.resolve_impl(cfg.encoder_impl) == "onednn"
+
+
 def refresh_math(cfg: LearnerConfig) -> str:
     """``cfg.refresh_math`` with "auto" resolved: bf16 where the refresh runs on oneDNN."""
     if cfg.refresh_math != "auto":
         return cfg.refresh_math
-    return "bf16" if networks.resolve_impl(cfg.encoder_impl) == "onednn" else "fp32"
+    return "bf16" if _native(cfg) else "fp32"
 
 
 SEED_VMAPS = ("auto", "map", "loop", "batched")
@@ -179,7 +184,7 @@ def seed_vmap(cfg: LearnerConfig) -> str:
         raise ValueError(f"seed_vmap must be one of {SEED_VMAPS}, not {cfg.seed_vmap!r}")
     if cfg.seed_vmap != "auto":
         return cfg.seed_vmap
-    return "map" if networks.resolve_impl(cfg.encoder_impl) == "onednn" else "loop"
+    return "map" if _native(cfg) else "loop"
 
 
 def _head(cfg: LearnerConfig):

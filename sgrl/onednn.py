@@ -204,7 +204,7 @@ def conv1_pool_bias_relu(x: jax.Array, kernel: jax.Array,
     Returns:
       (out, arg) as ``pool_bias_relu`` returns them.
     """
-    out = _conv1_pool_shape(x, kernel)
+    out = _conv1_pool_shape(x.shape, kernel.shape)
     return tuple(_call("sgrl_conv1_pool_fwd", (jax.ShapeDtypeStruct(out, np.float32),
                                                jax.ShapeDtypeStruct(out, np.int8)),
                        x, kernel, bias))
@@ -213,14 +213,15 @@ def conv1_pool_bias_relu(x: jax.Array, kernel: jax.Array,
 def conv1_pool_bias_relu_infer(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """``conv1_pool_bias_relu``'s out alone (no residual written)."""
     return _call("sgrl_conv1_pool_infer",
-                 jax.ShapeDtypeStruct(_conv1_pool_shape(x, kernel), np.float32), x, kernel, bias)
+                 jax.ShapeDtypeStruct(_conv1_pool_shape(x.shape, kernel.shape), np.float32),
+                 x, kernel, bias)
 
 
 def conv1_pool_bias_relu_grad(x: jax.Array, arg: jax.Array, g: jax.Array,
                               kernel_shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
     """The VJP of ``conv1_pool_bias_relu`` for the kernel and the bias: (dkernel
     f32[kernel_shape], dbias f32[C]), from x, the residual arg and the cotangent g."""
-    _conv1_pool_shape(x, jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32))  # validates
+    _conv1_pool_shape(x.shape, tuple(kernel_shape))  # validates
     return tuple(_call("sgrl_conv1_pool_bwd",
                        (jax.ShapeDtypeStruct(tuple(kernel_shape), np.float32),
                         jax.ShapeDtypeStruct(tuple(kernel_shape[-1:]), np.float32)), x, arg, g))
@@ -234,12 +235,13 @@ def conv1_pool_ok(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...]) -> bo
             and kernel_shape[2] == 1 and kernel_shape[3] % 16 == 0)
 
 
-def _conv1_pool_shape(x: jax.Array, kernel: jax.Array) -> tuple[int, ...]:
-    if not conv1_pool_ok(x.shape, kernel.shape):
+def _conv1_pool_shape(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The fused first block's output shape; a ValueError naming the shapes it rejects."""
+    if not conv1_pool_ok(x_shape, kernel_shape):
         raise ValueError(f"the fused first block needs x [B,H,W,1] (H, W ≥ 3) and a kernel "
-                         f"[k,k,1,C] with C a multiple of 16, got x {x.shape}, kernel "
-                         f"{kernel.shape}: use conv and pool_bias_relu instead")
-    return pool_shape((*x.shape[:3], kernel.shape[3]))
+                         f"[k,k,1,C] with C a multiple of 16, got x {tuple(x_shape)}, kernel "
+                         f"{tuple(kernel_shape)}: use conv and pool_bias_relu instead")
+    return pool_shape((*x_shape[:3], kernel_shape[3]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -189,15 +189,17 @@ __attribute__((always_inline)) inline void ConvRow1(const float* pr, int64_t wp,
   for (; x0 < width; ++x0) ConvBlock1<1, kG, kK>(pr + x0, wp, k, w, c, yr + x0 * c);
 }
 
-// One image's SAME convolution with one input channel: y[H, W, C] from x[H, W] and
-// w[k, k, C]. p holds x zero-padded to (H + k − 1) × (W + k − 1). The paper's layer
-// (k = 5, C = 32) has its own instance: all 32 channels per block, 25 taps unrolled.
+// p = one image's x[H, W] zero-padded to (H + k − 1) × (W + k − 1) for a SAME k×k
+// convolution.
 void Pad1(const Shape& s, int64_t k, const float* x, float* p) {
   const int64_t lo = (k - 1) / 2, wp = s.w + k - 1;
   std::fill(p, p + (s.h + k - 1) * wp, 0.0f);
   for (int64_t r = 0; r < s.h; ++r) std::copy(x + r * s.w, x + (r + 1) * s.w, p + (r + lo) * wp + lo);
 }
 
+// One image's SAME convolution with one input channel: y[H, W, C] from x[H, W] and
+// w[k, k, C], through p (Pad1). The paper's layer (k = 5, C = 32) has its own instance:
+// all 32 channels per block, 25 taps unrolled.
 SGRL_CLONES void ConvImage1(const Shape& s, int64_t k, const float* x, const float* w, float* y,
                             float* p) {
   const int64_t c = s.c, wp = s.w + k - 1;
@@ -258,6 +260,25 @@ SGRL_CLONES void WgradImage1(const Shape& s, int64_t k, const float* p, const fl
       }
 }
 
+// Image n's pool forward from its conv output yn (arg = nullptr: no residual).
+void PoolImage(const Shape& s, int64_t n, const float* yn, const float* bias, float* out,
+               int8_t* arg, float* m, float* t) {
+  const int64_t pooled = s.ho * s.wo * s.c;
+  if (arg)
+    FwdImage<true>(s, yn, bias, out + n * pooled, arg + n * pooled, m, t);
+  else
+    FwdImage<false>(s, yn, bias, out + n * pooled, nullptr, m, t);
+}
+
+// per_image[n * len + i] summed over the images in order into out[len]: the same sums
+// for any thread count.
+void SumOverImages(const std::vector<float>& per_image, int64_t images, int64_t len,
+                   float* out) {
+  std::fill(out, out + len, 0.0f);
+  for (int64_t n = 0; n < images; ++n)
+    for (int64_t i = 0; i < len; ++i) out[i] += per_image[n * len + i];
+}
+
 // The first block over every image (conv into a per-thread buffer, then the pool), on
 // the worker's team; arg = nullptr: no residual.
 void FusedForward(const Shape& s, int64_t k, const float* x, const float* w, const float* bias,
@@ -270,11 +291,7 @@ void FusedForward(const Shape& s, int64_t k, const float* x, const float* w, con
 #pragma omp for schedule(static)
       for (int64_t n = 0; n < s.b; ++n) {
         ConvImage1(s, k, x + n * s.h * s.w, w, y.data(), p.data());
-        float* on = out + n * s.ho * s.wo * s.c;
-        if (arg)
-          FwdImage<true>(s, y.data(), bias, on, arg + n * s.ho * s.wo * s.c, m.data(), t.data());
-        else
-          FwdImage<false>(s, y.data(), bias, on, nullptr, m.data(), t.data());
+        PoolImage(s, n, y.data(), bias, out, arg, m.data(), t.data());
       }
     }
   });
@@ -288,14 +305,8 @@ void Forward(const Shape& s, const float* y, const float* bias, float* out, int8
       std::vector<float> m(s.w * s.c);
       std::vector<float> t(s.w * s.c);
 #pragma omp for schedule(static)
-      for (int64_t n = 0; n < s.b; ++n) {
-        const float* yn = y + n * s.h * s.w * s.c;
-        float* on = out + n * s.ho * s.wo * s.c;
-        if (arg)
-          FwdImage<true>(s, yn, bias, on, arg + n * s.ho * s.wo * s.c, m.data(), t.data());
-        else
-          FwdImage<false>(s, yn, bias, on, nullptr, m.data(), t.data());
-      }
+      for (int64_t n = 0; n < s.b; ++n)
+        PoolImage(s, n, y + n * s.h * s.w * s.c, bias, out, arg, m.data(), t.data());
     }
   });
 }
@@ -311,20 +322,30 @@ ffi::Error CheckedForward(ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> bias, f
   return ffi::Error::Success();
 }
 
-// Checks the first block's operands and runs FusedForward (arg = nullptr: infer).
-ffi::Error CheckedFused(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
-                        ffi::Buffer<ffi::F32> bias, float* out, ffi::Span<const int64_t> out_dims,
-                        int8_t* arg) {
-  const auto xd = x.dimensions(), wd = w.dimensions();
+// The first block's x [B,H,W,1] and kernel (or its gradient) [k,k,1,C], C a multiple of
+// 16; then the pool's shapes: pooled [B,Ho,Wo,C] and bias (or its gradient) [C].
+ffi::Error CheckFirstBlock(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> wd,
+                           ffi::Span<const int64_t> pooled, ffi::Span<const int64_t> bias,
+                           Shape* s) {
   if (xd.size() != 4 || xd[3] != 1 || wd.size() != 4 || wd[0] != wd[1] || wd[2] != 1 ||
-      bias.dimensions().size() != 1)
+      bias.size() != 1)
     return ffi::Error::InvalidArgument(
         "sgrl conv1 pool: x must be [B,H,W,1], w [k,k,1,C] and bias [C]");
   if (wd[3] % kLanes != 0)
     return ffi::Error::InvalidArgument("sgrl conv1 pool: C must be a multiple of 16");
-  const Shape s = PoolShape(xd[0], xd[1], xd[2], wd[3]);
-  if (auto err = CheckShapes(s, out_dims, bias.dimensions()[0]); err.failure()) return err;
-  FusedForward(s, wd[0], x.typed_data(), w.typed_data(), bias.typed_data(), out, arg);
+  *s = PoolShape(xd[0], xd[1], xd[2], wd[3]);
+  return CheckShapes(*s, pooled, bias[0]);
+}
+
+// Checks the first block's operands and runs FusedForward (arg = nullptr: infer).
+ffi::Error CheckedFused(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                        ffi::Buffer<ffi::F32> bias, float* out, ffi::Span<const int64_t> out_dims,
+                        int8_t* arg) {
+  Shape s;
+  if (auto err = CheckFirstBlock(x.dimensions(), w.dimensions(), out_dims, bias.dimensions(), &s);
+      err.failure())
+    return err;
+  FusedForward(s, w.dimensions()[0], x.typed_data(), w.typed_data(), bias.typed_data(), out, arg);
   return ffi::Error::Success();
 }
 
@@ -344,16 +365,15 @@ ffi::Error FusedInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
 // gradient; both are summed over the images in order (thread-count independent).
 ffi::Error FusedBwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S8> arg, ffi::Buffer<ffi::F32> g,
                     ffi::Result<ffi::Buffer<ffi::F32>> dw, ffi::Result<ffi::Buffer<ffi::F32>> db) {
-  const auto xd = x.dimensions(), wd = dw->dimensions();
-  if (xd.size() != 4 || xd[3] != 1 || wd.size() != 4 || wd[0] != wd[1] || wd[2] != 1 ||
-      wd[3] % kLanes != 0)
-    return ffi::Error::InvalidArgument(
-        "sgrl conv1 pool bwd: x must be [B,H,W,1] and dw [k,k,1,C] with C a multiple of 16");
-  const Shape s = PoolShape(xd[0], xd[1], xd[2], wd[3]);
-  if (auto err = CheckShapes(s, g.dimensions(), db->dimensions()[0]); err.failure()) return err;
+  Shape s;
+  if (auto err = CheckFirstBlock(x.dimensions(), dw->dimensions(), g.dimensions(),
+                                 db->dimensions(), &s);
+      err.failure())
+    return err;
   if (arg.element_count() != g.element_count())
     return ffi::Error::InvalidArgument("sgrl conv1 pool bwd: arg must have g's shape");
-  const int64_t k = wd[0], taps = k * k * s.c, in = s.h * s.w, pooled = s.ho * s.wo * s.c;
+  const int64_t k = dw->dimensions()[0], taps = k * k * s.c, in = s.h * s.w,
+                pooled = s.ho * s.wo * s.c;
   std::vector<float> per_image_dw(s.b * taps), per_image_db(s.b * s.c);
   sgrl::TheWorker().Run([&] {
 #pragma omp parallel
@@ -368,14 +388,8 @@ ffi::Error FusedBwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S8> arg, ffi::Buff
       }
     }
   });
-  float* dwp = dw->typed_data();
-  float* dbp = db->typed_data();
-  std::fill(dwp, dwp + taps, 0.0f);
-  std::fill(dbp, dbp + s.c, 0.0f);
-  for (int64_t n = 0; n < s.b; ++n) {  // in image order: the same sums for any thread count
-    for (int64_t i = 0; i < taps; ++i) dwp[i] += per_image_dw[n * taps + i];
-    for (int64_t ch = 0; ch < s.c; ++ch) dbp[ch] += per_image_db[n * s.c + ch];
-  }
+  SumOverImages(per_image_dw, s.b, taps, dw->typed_data());
+  SumOverImages(per_image_db, s.b, s.c, db->typed_data());
   return ffi::Error::Success();
 }
 
@@ -407,10 +421,7 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> g, ffi::Buffer<ffi::S8> arg,
       BwdImage(s, gp + n * s.ho * s.wo * s.c, ap + n * s.ho * s.wo * s.c,
                dp + n * s.h * s.w * s.c, per_image.data() + n * s.c);
   });
-  float* dbp = db->typed_data();
-  std::fill(dbp, dbp + s.c, 0.0f);
-  for (int64_t n = 0; n < s.b; ++n)  // in image order: the same sum for any thread count
-    for (int64_t ch = 0; ch < s.c; ++ch) dbp[ch] += per_image[n * s.c + ch];
+  SumOverImages(per_image, s.b, s.c, db->typed_data());
   return ffi::Error::Success();
 }
 
