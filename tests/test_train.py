@@ -85,24 +85,33 @@ def test_smoke_run_writes_every_output(agent, reference, tmp_path, expert_file):
 def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference, tmp_path,
                                                                        expert_file):
     """Two SIGKILLs at random moments within an epoch (the first after epoch 0's
-    checkpoint, the second after epoch 1's, each up to 1 s later), then a resume.
+    checkpoint, the second after epoch 1's), then a resume.
 
     The kills are placed after a checkpoint, not at a random time since the start: a
     faster update (session 5) let the whole run finish inside the old 0.5–6 s window.
+    Each kill waits a random fraction (up to half) of the reference run's epoch time,
+    measured on this machine, not a fixed second: session 8's faster update let epoch 2
+    finish inside a 1 s window on CI. A run that finished anyway (a stalled host) is
+    tried again in a fresh directory, at most three times.
     """
-    run = tmp_path / "killed"
-    args = smoke(run, expert_file, "--seeds", "2", "--epochs", "3")
+    epoch_s = min(m["epoch_time"] for m in read_metrics(reference / "metrics.jsonl")
+                  if m["epoch"] > 0)  # (epoch 0 holds the compilation)
     rng = np.random.default_rng(7)
-    for wait_for in ("checkpoints/24", "checkpoints/48"):
-        proc = exp(args)
-        deadline = time.time() + 300
-        marker = run / wait_for
-        while time.time() < deadline and not marker.exists():
-            time.sleep(0.05)
-        time.sleep(rng.uniform(0.0, 1.0))
-        os.killpg(proc.pid, signal.SIGKILL)  # the engines die with it, as on a dead machine
-        proc.communicate(timeout=60)
-        assert proc.returncode == -signal.SIGKILL
+    for attempt in range(3):
+        run = tmp_path / f"killed{attempt}"
+        args = smoke(run, expert_file, "--seeds", "2", "--epochs", "3")
+        for wait_for in ("checkpoints/24", "checkpoints/48"):
+            proc = exp(args)
+            deadline = time.time() + 300
+            marker = run / wait_for
+            while time.time() < deadline and not marker.exists():
+                time.sleep(0.01)
+            time.sleep(rng.uniform(0.0, 0.5 * epoch_s))
+            os.killpg(proc.pid, signal.SIGKILL)  # the engines die with it, as on a dead machine
+            proc.communicate(timeout=60)
+            assert proc.returncode == -signal.SIGKILL
+        if len(read_metrics(run / "metrics.jsonl")) < 6:
+            break
     assert len(read_metrics(run / "metrics.jsonl")) < 6, "killed too late to test resume"
     run_exp(args)
     assert det(run) == det(reference)
@@ -114,7 +123,7 @@ def test_sigint_and_sigterm_checkpoint_and_resume(signum, reference, tmp_path, e
     proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     deadline = time.time() + 300
     while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
-        time.sleep(0.2)
+        time.sleep(0.05)
     if signum == signal.SIGINT:
         os.killpg(proc.pid, signum)  # as Ctrl-C does: the engines get it too
     else:
@@ -170,7 +179,7 @@ def test_a_failed_engine_is_restarted_and_changes_nothing_else(fault, reference,
                      "--engine-timeout", "5"))
     deadline = time.time() + 300
     while time.time() < deadline and not (run / "checkpoints" / "24").exists():
-        time.sleep(0.2)
+        time.sleep(0.05)
     # The first engine started is seed 0's training environment.
     engines = sorted((p for p in psutil.Process(proc.pid).children(recursive=True)
                       if "vizdoom" in p.name()), key=lambda p: p.create_time())
@@ -199,7 +208,7 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
     proc = exp(args(run))
     deadline = time.time() + 300
     while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
-        time.sleep(0.2)
+        time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, out
