@@ -155,15 +155,21 @@ def act_latency(cfg, options, rng, memory) -> float:
     return timeit(lambda: act(state.params, memory, obs, next(keys), 0.05), reps=50, warmup=3)
 
 
-def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> tuple[float, float]:
-    """(exact lax.top_k, lax.approx_max_k) seconds for ``queries`` queries over n keys."""
+def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> dict[str, float]:
+    """Seconds of the scores and their top-k for ``queries`` queries over n keys, by
+    method: exact lax.top_k, lax.approx_max_k, and (built) sgrl's native exact top-k,
+    the one ``subgoals.top_k_pairs`` uses."""
     q = jax.random.normal(jax.random.key(4), (queries, dim))
     keys = jax.random.normal(jax.random.key(5), (n, dim))
     mask = jnp.ones(n, bool)
     scores = lambda q, keys, mask: jnp.where(mask, q @ keys.T, -jnp.inf)  # noqa: E731
-    exact = jax.jit(lambda *a: jax.lax.top_k(scores(*a), k))
-    approx = jax.jit(lambda *a: jax.lax.approx_max_k(scores(*a), k, recall_target=0.95))
-    return timeit(exact, q, keys, mask, reps=20), timeit(approx, q, keys, mask, reps=20)
+    fns = {"lax.top_k": lambda *a: jax.lax.top_k(scores(*a), k),
+           "lax.approx_max_k": lambda *a: jax.lax.approx_max_k(scores(*a), k,
+                                                               recall_target=0.95)}
+    if onednn.available():  # (its own scores: the masking is inside)
+        fns["sgrl native (onednn.dot_top_k)"] = jax.vmap(
+            lambda q, keys, mask: onednn.dot_top_k(q, keys, mask, k), (0, None, None))
+    return {name: timeit(jax.jit(f), q, keys, mask, reps=20) for name, f in fns.items()}
 
 
 EIGEN_CONV = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
@@ -397,9 +403,8 @@ def main(argv: list[str] | None = None) -> None:
         bench_update_grid(rng, memory)
     t_dqn, t_ours, achieved, t_refresh = bench_defaults(rng, memory, peak)
     for n in (10_000, 100_000):
-        exact, approx = top_k_times(n)
-        row(f"top-5 of N={n}, 64 queries × 16: lax.top_k", exact * 1e3, "ms")
-        row(f"top-5 of N={n}, 64 queries × 16: lax.approx_max_k", approx * 1e3, "ms")
+        for name, t in top_k_times(n).items():
+            row(f"top-5 of N={n}, 64 queries × 16: {name}", t * 1e3, "ms")
     seeds = bench_seeds(rng, memory)
     t_vmap5, t_turn5 = seeds[5]
     flop_ratio = (update_flops(learner.LearnerConfig(agent="ours", num_actions=A))

@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 NATIVE = Path(__file__).parent / "_native"
-SOURCES = (NATIVE / "onednn_conv.cc", NATIVE / "pool.cc")
+SOURCES = (NATIVE / "onednn_conv.cc", NATIVE / "pool.cc", NATIVE / "topk.cc")
 HEADERS = (NATIVE / "worker.h",)
 LIBRARY = NATIVE / "libsgrl_onednn.so"
 _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
@@ -43,7 +43,8 @@ _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_pool_fwd": "SgrlPoolFwd", "sgrl_pool_infer": "SgrlPoolInfer",
              "sgrl_pool_bwd": "SgrlPoolBwd", "sgrl_conv1_pool_fwd": "SgrlConv1PoolFwd",
              "sgrl_conv1_pool_infer": "SgrlConv1PoolInfer",
-             "sgrl_conv1_pool_bwd": "SgrlConv1PoolBwd"}
+             "sgrl_conv1_pool_bwd": "SgrlConv1PoolBwd",
+             "sgrl_dot_top_k": "SgrlDotTopK"}
 
 
 def build(quiet: bool = False) -> Path:
@@ -103,11 +104,11 @@ def available() -> bool:
     return True
 
 
-def _call(name: str, out, *args: jax.Array, **attrs):
+def _call(name: str, out, *args: jax.Array, vmap_method: str = "sequential", **attrs):
     if not available():
         raise RuntimeError("sgrl's native kernels (oneDNN convolutions, pools) are not "
                            "built: python -m sgrl.onednn build (or use encoder impl 'seed')")
-    ys = jax.ffi.ffi_call(name, out, vmap_method="sequential")(*args, **attrs)
+    ys = jax.ffi.ffi_call(name, out, vmap_method=vmap_method)(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
     return jax.tree.map(lambda y: vary_like(y, *args), ys)
@@ -242,6 +243,34 @@ def _conv1_pool_shape(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...]) -
                          f"[k,k,1,C] with C a multiple of 16, got x {tuple(x_shape)}, kernel "
                          f"{tuple(kernel_shape)}: use conv and pool_bias_relu instead")
     return pool_shape((*x_shape[:3], kernel_shape[3]))
+
+
+def dot_top_k(q: jax.Array, keys: jax.Array, mask: jax.Array, k: int) -> jax.Array:
+    """The indices i32[k] of the k largest scores ``keys @ q`` over ``mask``, in one
+    pass over the keys, without writing the scores out.
+
+    Args:
+      q: f32[K], a query; keys: f32[N, K]; mask: bool[N] (a masked key scores −inf);
+        k: 1 ≤ k ≤ N.
+
+    The order is ``jax.lax.top_k``'s (larger first, ties to the lower index, over the
+    IEEE total order) on fp32 scores summed over K in index order, which may differ
+    from XLA's matmul in the last bit. vmap over any operand is one call. Not
+    differentiable: ``sgrl.subgoals.extract`` recomputes the chosen scores.
+
+    Raises:
+      ValueError: naming the operand shapes or dtypes it rejects.
+    """
+    ok = (q.dtype == keys.dtype == np.float32 and mask.dtype == np.bool_ and q.ndim == 1
+          and keys.shape == (*mask.shape, *q.shape) and 1 <= k <= mask.shape[0])
+    if not ok:
+        raise ValueError(f"native dot_top_k needs q f32[K], keys f32[N, K], mask bool[N] "
+                         f"and 1 ≤ k ≤ N, got q {q.dtype}{list(q.shape)}, keys "
+                         f"{keys.dtype}{list(keys.shape)}, mask {mask.dtype}"
+                         f"{list(mask.shape)}, k = {k}: use jax.lax.top_k on the scores")
+    # Unbatched operands get size-1 leading dimensions under vmap; the kernel broadcasts.
+    return _call("sgrl_dot_top_k", jax.ShapeDtypeStruct((k,), np.int32), q, keys, mask,
+                 vmap_method="expand_dims")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgrl import onednn
 from sgrl.networks import Encoder
 
 EPS = 1e-6
@@ -124,8 +125,10 @@ def refresh(encoder_params: Any, memory: Memory, *, encoder: Encoder | None = No
 
 def keys(extractor_params: Any, memory: Memory, idx: jax.Array | None = None) -> jax.Array:
     """k_i = W^k φ(ŝ_i) for the pairs ``idx`` (all by default): f32[len, K]."""
-    pairs = memory.pairs if idx is None else memory.pairs[idx]
-    return jax.lax.stop_gradient(memory.cache)[pairs[:, 0]] @ extractor_params["w_k"]
+    cache = jax.lax.stop_gradient(memory.cache)
+    if idx is None:  # project the frames, then gather K, not H, floats per pair
+        return (cache @ extractor_params["w_k"])[memory.pairs[:, 0]]
+    return cache[memory.pairs[idx, 0]] @ extractor_params["w_k"]
 
 
 def values(extractor_params: Any, memory: Memory, idx: jax.Array | None = None) -> jax.Array:
@@ -152,6 +155,21 @@ def top_k_masked(scores: jax.Array, mask: jax.Array, k: int):
     return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), k)
 
 
+def top_k_pairs(keys: jax.Array, query: jax.Array, mask: jax.Array, k: int) -> jax.Array:
+    """The pairs i32[k] of the k largest scores ``keys @ query`` over ``mask``, exactly.
+
+    With sgrl's native kernels built, ``onednn.dot_top_k`` computes the scores as it
+    selects (64 queries over N = 10,000: 0.36 ms, against 1.34 for XLA's matmul and
+    TopK; ``make bench ARGS=learner``'s top-k rows); else ``top_k_masked`` on XLA's
+    matmul. The two agree except between scores within rounding of each other (the
+    sums run in another order). No gradient: the caller recomputes the chosen scores.
+    """
+    keys, query = jax.lax.stop_gradient(keys), jax.lax.stop_gradient(query)
+    if onednn.available() and keys.dtype == query.dtype == jnp.float32 and k <= len(keys):
+        return onednn.dot_top_k(query, keys, mask.astype(bool), k)
+    return top_k_masked(keys @ query, mask, k)[1]
+
+
 def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
             eps: float = EPS) -> tuple[jax.Array, dict]:
     """The sub-goal g(s) of one state (vmap over states with ``in_axes=(None, 0, None)``).
@@ -172,8 +190,7 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     # recomputed from their own keys. Same values, and the gradient of a top-k is
     # the selection, so it is the same gradient too, but it flows through k keys,
     # not a dense [N] cotangent and two N-sized matmuls (ours' update 81 → 74 ms).
-    _, idx = top_k_masked(jax.lax.stop_gradient(keys(extractor_params, memory) @ query),
-                          memory.mask, k)
+    idx = top_k_pairs(keys(extractor_params, memory), query, memory.mask, k)
     valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
     top = jnp.where(valid, keys(extractor_params, memory, idx) @ query, -jnp.inf)
     # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so

@@ -223,3 +223,91 @@ def test_fused_first_block_bad_operands_get_an_error_that_names_them():
     with pytest.raises(ValueError, match=r"x \[B,H,W,1\]"):
         onednn.conv1_pool_bias_relu_infer(jnp.zeros((1, 8, 8, 2)), jnp.zeros((5, 5, 2, 16)),
                                           jnp.zeros(16))
+
+
+def _brute_force_dot_top_k(q, keys, mask, k):
+    scores = np.where(mask, keys.astype(np.float64) @ q, -np.inf)
+    return np.argsort(-scores, kind="stable")[:k]  # ties: the lower index first
+
+
+@pytest.mark.parametrize("n,kd,k,drop", [(10_000, 16, 5, 0.0), (100_000, 16, 5, 0.5),
+                                         (1000, 16, 64, 0.2), (37, 3, 5, 0.0), (7, 16, 5, 0.8),
+                                         (300, 16, 300, 0.5), (1000, 24, 5, 0.1)])
+def test_dot_top_k_is_the_exact_top_k_with_ties_and_masks(n, kd, k, drop):
+    rng = np.random.default_rng(n + k)
+    mask = rng.random(n) >= drop
+    # Small integers: every product and sum is exact, so ties are real ties.
+    q, keys = (rng.integers(-3, 4, shape).astype(np.float32) for shape in ((kd,), (n, kd)))
+    idx = jax.jit(onednn.dot_top_k, static_argnums=3)(q, keys, mask, k)
+    np.testing.assert_array_equal(idx, _brute_force_dot_top_k(q, keys, mask, k))
+    q, keys = rng.normal(size=kd).astype(np.float32), rng.normal(size=(n, kd)).astype(np.float32)
+    idx = onednn.dot_top_k(jnp.asarray(q), jnp.asarray(keys), jnp.asarray(mask), k)
+    np.testing.assert_array_equal(idx, _brute_force_dot_top_k(q, keys, mask, k))
+
+
+def test_dot_top_k_orders_zeros_infinities_and_nans_as_lax_top_k():
+    """The IEEE total order, lax.top_k's comparator: −NaN < −inf < −0 < +0 < inf < NaN."""
+    special = np.array([1.0, np.nan, -0.0, 0.0, np.inf, -np.inf, -np.nan, 1.0, 0.0, -0.0],
+                       np.float32)
+    scores = np.tile(special, 5)[:48]  # three blocks of 16
+    keys, q = scores[:, None], np.ones(1, np.float32)  # K = 1: each score is 1 · its key
+    mask = np.ones(48, bool)
+    for k in (1, 5, 20, 48):
+        np.testing.assert_array_equal(onednn.dot_top_k(q, keys, mask, k),
+                                      jax.lax.top_k(scores, k)[1])
+
+
+def test_dot_top_k_under_vmap_over_queries_seeds_and_memories():
+    rng = np.random.default_rng(1)
+    S, B, n, kd, k = 3, 5, 500, 16, 5
+    q = rng.normal(size=(S, B, kd)).astype(np.float32)
+    keys = rng.normal(size=(S, n, kd)).astype(np.float32)
+    mask = rng.random((S, n)) > 0.3
+    f = partial(onednn.dot_top_k, k=k)
+    expected = np.array([[_brute_force_dot_top_k(q[s, b], keys[s], mask[s], k)
+                          for b in range(B)] for s in range(S)])
+    states = jax.vmap(f, (0, None, None))  # the extractor's: one seed's memory
+    np.testing.assert_array_equal(jax.jit(jax.vmap(states))(q, keys, mask), expected)
+    # Seeds outside, with the mask shared: the kernel broadcasts what is not batched.
+    shared = np.array([[_brute_force_dot_top_k(q[s, b], keys[s], mask[0], k) for b in range(B)]
+                       for s in range(S)])
+    np.testing.assert_array_equal(jax.vmap(states, (0, 0, None))(q, keys, mask[0]), shared)
+    # One query against each seed's memory (the query is the broadcast one).
+    one = np.array([_brute_force_dot_top_k(q[0, 0], keys[s], mask[s], k) for s in range(S)])
+    np.testing.assert_array_equal(jax.vmap(f, (None, 0, 0))(q[0, 0], keys, mask), one)
+
+
+def test_extract_takes_the_native_top_k_and_keeps_its_gradient():
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (301, 8, 8, 1), dtype=np.uint8)
+    mem = subgoals.make_memory(frames, np.stack([np.arange(300), np.arange(1, 301)], 1))
+    mem = mem.replace(cache=jnp.asarray(rng.normal(size=(301, 64)), jnp.float32))
+    params = subgoals.init_extractor(jax.random.key(3))
+    phi = jnp.asarray(rng.normal(size=(8, 64)), jnp.float32)
+    # A new function each time: jit's trace cache would keep the first choice.
+    ext = lambda: jax.vmap(partial(subgoals.extract), (None, 0, None))  # noqa: E731
+    hlo = jax.jit(ext()).lower(params, phi, mem).as_text()
+    assert "sgrl_dot_top_k" in hlo and "chlo.top_k" not in hlo
+
+    def loss(params, phi, ext):
+        g, _ = ext(params, phi, mem)
+        return jnp.sum(g * jnp.arange(1.0, 9.0))
+    native = jax.grad(loss)(params, phi, ext())
+    available = onednn.available
+    try:
+        onednn.available = lambda: False  # (read at trace time)
+        assert "chlo.top_k" in jax.jit(ext()).lower(params, phi, mem).as_text()
+        reference = jax.grad(loss)(params, phi, ext())
+    finally:
+        onednn.available = available
+    chex.assert_trees_all_close(native, reference, rtol=1e-6, atol=1e-7)
+
+
+def test_dot_top_k_bad_operands_get_an_error_that_names_them():
+    q, keys, mask = jnp.zeros(16), jnp.zeros((10, 16)), jnp.ones(10, bool)
+    with pytest.raises(ValueError, match="1 ≤ k ≤ N"):
+        onednn.dot_top_k(q, keys, mask, 11)
+    with pytest.raises(ValueError, match=r"keys f32\[N, K\]"):
+        onednn.dot_top_k(q, keys.T, mask, 5)
+    with pytest.raises(ValueError, match="mask bool"):
+        onednn.dot_top_k(q, keys, mask.astype(jnp.float32), 5)
