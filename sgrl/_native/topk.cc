@@ -68,16 +68,23 @@ constexpr int64_t kRows = 8;    // queries per block: eight independent FMA chai
 
 // Whether every lane of a comparison is true (−1), as a tree of halvings.
 inline bool AllTrue(I16 x) {
+#if defined(__clang__) || __GNUC__ >= 12
   typedef int32_t I8 __attribute__((vector_size(32)));
   typedef int32_t I4 __attribute__((vector_size(16)));
   const I8 a = __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7) &
                __builtin_shufflevector(x, x, 8, 9, 10, 11, 12, 13, 14, 15);
   const I4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) & __builtin_shufflevector(a, a, 4, 5, 6, 7);
   return (b[0] & b[1] & b[2] & b[3]) != 0;
+#else
+  int32_t all = -1;
+  for (int i = 0; i < 16; ++i) all &= x[i];
+  return all != 0;
+#endif
 }
 
 // A 16 × 16 block transposed in registers: four stages, each swapping the off-diagonal
 // d × d sub-blocks of every 2d × 2d block (64 two-source shuffles in all).
+#if defined(__clang__) || __GNUC__ >= 12
 template <int D, size_t... I>
 inline V16 SwapLo(V16 a, V16 b, std::index_sequence<I...>) {
   return __builtin_shufflevector(a, b, ((I & D) ? 16 + I - D : I)...);
@@ -95,11 +102,19 @@ __attribute__((always_inline)) inline void Stage(V16* r) {
     r[i | D] = SwapHi<D>(a, b, std::make_index_sequence<16>{});
   }
 }
+#endif
 __attribute__((always_inline)) inline void Transpose16(V16* r) {
+#if defined(__clang__) || __GNUC__ >= 12  // __builtin_shufflevector
   Stage<8>(r);
   Stage<4>(r);
   Stage<2>(r);
   Stage<1>(r);
+#else  // (older compilers: through memory, lane by lane)
+  V16 t[16];
+  for (int i = 0; i < 16; ++i)
+    for (int j = 0; j < 16; ++j) t[j][i] = r[i][j];
+  for (int i = 0; i < 16; ++i) r[i] = t[i];
+#endif
 }
 
 // The 16 scores of a block of keys for kRows queries: acc[r] = Σ_j q[r, j] kt[j],
