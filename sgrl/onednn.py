@@ -10,9 +10,11 @@ backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
 as three FFI handlers, and ``sgrl/_native/pool.cc`` the 3×3/2 max-pool with its bias
 and ReLU (forward with an int8 residual, forward without, backward; docs/method.md,
 "Native pool") and the encoder's one-channel first block, convolution and pool fused
-(the same three passes, kernel and bias gradients; "Fused first block"); this module
-builds, loads and calls them. All of them run on one
-worker thread (``sgrl/_native/worker.h``), so one OpenMP team serves them all.
+(the same three passes, kernel and bias gradients; "Fused first block"), and
+``sgrl/_native/topk.cc`` the extractor's scores with their exact top-k in one pass
+(``dot_top_k``; "Native top-k"); this module builds, loads and calls them. The
+convolutions and pools run on one worker thread (``sgrl/_native/worker.h``), so one
+OpenMP team serves them all; the top-k, single-threaded, on XLA's calling thread.
 
 Build (the Makefile does it after installing; needs g++ and the
 ``onednn-devel-cpu-gomp`` wheel, a Linux x86-64 dependency of sgrl)::
