@@ -4,7 +4,9 @@
 // in lax.top_k's order: larger first, equal scores the lower index first, over the
 // IEEE total order (−NaN < −inf < −0 < +0 < +inf < +NaN), with masked scores −inf.
 // It is the exact top-k of its own fp32 scores, each a sum over K in index order
-// (tests/test_onednn.py). The leading dimensions broadcast (a size-1 dimension
+// (tests/test_onednn.py), with fused multiply-adds where the CPU has them (the
+// x86-64-v3 and v4 builds; the baseline build rounds each product, so a score can
+// differ in its last bit from one CPU to another, as XLA's own matmuls do). The leading dimensions broadcast (a size-1 dimension
 // repeats): under vmap the queries are batched and one seed's keys and mask are not.
 //
 // XLA took 1.4 ms for the scores and the top-5 of 64 queries over N = 10,000 keys
