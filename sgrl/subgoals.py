@@ -159,10 +159,13 @@ def top_k_pairs(keys: jax.Array, query: jax.Array, mask: jax.Array, k: int) -> j
     """The pairs i32[k] of the k largest scores ``keys @ query`` over ``mask``, exactly.
 
     With sgrl's native kernels built, ``onednn.dot_top_k`` computes the scores as it
-    selects (64 queries over N = 10,000: 0.36 ms, against 1.34 for XLA's matmul and
-    TopK; ``make bench ARGS=learner``'s top-k rows); else ``top_k_masked`` on XLA's
-    matmul. The two agree except between scores within rounding of each other (the
-    sums run in another order). No gradient: the caller recomputes the chosen scores.
+    selects (64 queries over N = 10,000: 0.35 ms, against 1.32 for XLA's matmul and
+    TopK; ``make bench ARGS=learner``'s top-k rows, results/bench_learner_session9.md);
+    else ``top_k_masked`` on XLA's matmul. The two agree except between scores within
+    rounding of each other (the sums run in another order). Unlike the convolutions,
+    the choice does not follow ``LearnerConfig.encoder_impl``: the native top-k is
+    the faster one under either encoder, and picks the same pairs. No gradient: the
+    caller recomputes the chosen scores.
     """
     keys, query = jax.lax.stop_gradient(keys), jax.lax.stop_gradient(query)
     if onednn.available() and keys.dtype == query.dtype == jnp.float32 and k <= len(keys):

@@ -42,6 +42,14 @@ inline int32_t Sortable(float v) {
   return b ^ ((b >> 31) & 0x7fffffff);
 }
 
+// The float of a Sortable key (the flip keeps the sign bit, so it is its own inverse).
+inline float FromSortable(int32_t s) {
+  const int32_t b = s ^ ((s >> 31) & 0x7fffffff);
+  float v;
+  std::memcpy(&v, &b, sizeof v);
+  return v;
+}
+
 // The k best (key, index) of one row so far, best first. Indices are offered in
 // increasing order, so an equal key never displaces one already held.
 struct Best {
@@ -174,10 +182,7 @@ void DotGroup(const float* q, int64_t rows, const float* keys, const bool* mask,
         *reinterpret_cast<V16*>(tmp) = s;
         for (int64_t i = 0; i < m; ++i)
           best[r].Offer(Sortable(tmp[i]), static_cast<int32_t>(c0 + i));
-        if (best[r].n == k) {
-          const int32_t key = best[r].keys[k - 1], b = key ^ ((key >> 31) & 0x7fffffff);
-          std::memcpy(&floor[r], &b, sizeof b);
-        }
+        if (best[r].n == k) floor[r] = FromSortable(best[r].keys[k - 1]);
       }
     }
   }
