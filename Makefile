@@ -21,7 +21,7 @@ RUN_DIR := $(if $(RUN),$(RUN),runs/$(TASK)-$(AGENT)-$(PRESET)-s$(SEEDS))
 # Every command runs under mimalloc (sgrl/allocator.py says why; SGRL_ALLOCATOR=system opts out).
 RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
-.PHONY: install test test-fast bench exp expert paper report lint clean
+.PHONY: install test test-fast bench exp expert paper report study study-report lint clean
 
 # sgrl's native kernels for the encoder, oneDNN's convolutions and the pools
 # (sgrl/onednn.py); where they cannot be built (no g++, not Linux x86-64) the build
@@ -65,6 +65,15 @@ $(EXPERT_FILE): | $(STAMP) $(NATIVE)
 paper: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) \
 	  --preset $(PRESET) $(ARGS)
+
+# The diagnostic study (experiments/study.py): STAGE=screen or confirm, resumable; then
+# results/study.md. `make study-report` rebuilds the report from results/study/ alone.
+STAGE ?= screen
+study: $(STAMP) $(NATIVE)
+	$(RUNPY) -m experiments.study run --stage $(STAGE) $(ARGS)
+
+study-report: $(STAMP)
+	$(PY) -m experiments.study report $(ARGS)
 
 report: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.report $(ARGS)

@@ -87,6 +87,27 @@ class Config:
     """Fraction of expert pairs kept (ours-half-data sets 0.5)."""
     top_k: int = 5
     """Sub-goal extractor: nearest expert pairs used."""
+    similarity: str = "dot"
+    """How the top-k chooses pairs: `dot` (largest inner product with the key) or `l2`
+    (the closest keys, the paper's KD-tree). docs/method.md says why `dot` is the default."""
+    subgoal: str = "extract"
+    """`extract` (g from the expert memory) or `constant` (g = 1/sqrt(V) everywhere: the
+    factorized head without sub-goals, a control for the study)."""
+    hidden: int = 64
+    """H, the width of the encoder's features."""
+    key_dim: int = 16
+    """K, the dimension of the extractor's keys."""
+    value_dim: int = 8
+    """V, the dimension of the extractor's values and sub-goals."""
+    tpg_weight: float = 1.0
+    """Weight of the TPG loss (0 freezes the extractor at its initialization)."""
+    tpg_return: str = "nstep"
+    """R_t of the TPG loss: `nstep` (task rewards + the target network's bootstrap) or
+    `task` (the window's task rewards alone, no bootstrap)."""
+    tpg_baseline: bool = False
+    """Subtract max_a Q(s_t, a) from R_t in the TPG loss (an advantage)."""
+    huber_delta: float | None = 1.0
+    """Huber delta of the TD loss (None: the squared loss)."""
     expert: str = ""
     """Expert dataset file ('' means data/experts/<task>-<profile>-scripted.npz)."""
     timeout: int | None = None
@@ -159,6 +180,9 @@ def learner_agent(agent: str) -> str:
 
 
 def _check(cfg: Config) -> None:
+    from sgrl.learner import SUBGOALS, TPG_RETURNS  # (imports jax, starts no runtime)
+    from sgrl.subgoals import SIMILARITIES
+
     rules = [
         (cfg.seeds >= 1, "seeds", "must be >= 1"),
         (cfg.epochs >= 1, "epochs", "must be >= 1"),
@@ -193,6 +217,14 @@ def _check(cfg: Config) -> None:
          "must be >= 0 (0: once per epoch)"),
         (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),
         (cfg.top_k >= 1, "top_k", "must be >= 1"),
+        (cfg.similarity in SIMILARITIES, "similarity", f"must be one of {SIMILARITIES}"),
+        (cfg.subgoal in SUBGOALS, "subgoal", f"must be one of {SUBGOALS}"),
+        (cfg.tpg_return in TPG_RETURNS, "tpg_return", f"must be one of {TPG_RETURNS}"),
+        (min(cfg.hidden, cfg.key_dim, cfg.value_dim) >= 1, "hidden/key_dim/value_dim",
+         "must be >= 1"),
+        (cfg.tpg_weight >= 0, "tpg_weight", "must be >= 0"),
+        (cfg.huber_delta is None or cfg.huber_delta > 0, "huber_delta",
+         "must be > 0 (or None for the squared loss)"),
         (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),
         (cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1"),
         (cfg.keep_checkpoints >= 2, "keep_checkpoints",

@@ -36,6 +36,8 @@ from sgrl.networks import DQNHead, Encoder, FactorizedQ, PolicyHead
 from sgrl.subgoals import Memory
 
 AGENTS = ("ours", "dqn", "lfd")
+TPG_RETURNS = ("nstep", "task")
+SUBGOALS = ("extract", "constant")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
@@ -99,8 +101,20 @@ class LearnerConfig:
     """How many memory pairs the softmax attends to."""
     tpg_weight: float = 1.0
     """Weight of the TPG loss (hparams["tpg_weight"]); it only reaches W^k, W^v anyway."""
+    tpg_return: str = "nstep"
+    """R_t of the TPG loss (``TPG_RETURNS``): "nstep", the n-step task return
+    bootstrapped from the target network (DESIGN.md's reading), or "task", the
+    window's discounted task rewards alone (no bootstrap from a Q that was trained
+    on the guidance reward too)."""
     tpg_baseline: bool = False
     """Use R_t − max_a Q(s_t, a) (an advantage) instead of R_t in the TPG loss."""
+    similarity: str = "dot"
+    """How the top-k chooses pairs: "dot" (largest ⟨q, k_i⟩) or "l2" (closest keys,
+    the paper's KD-tree); ``sgrl.subgoals.SIMILARITIES``."""
+    subgoal: str = "extract"
+    """Where g comes from (``SUBGOALS``): "extract" (the memory, the method) or
+    "constant" (g = 1/√V for every state: the factorized head without sub-goals, a
+    control arm; the extractor is then unused and TPG is 0)."""
     huber_delta: float | None = 1.0
     """Huber δ of the TD loss; None gives the squared loss."""
     eps: float = subgoals.EPS
@@ -244,9 +258,34 @@ def _metrics(**kw) -> dict:
     return {k: jnp.asarray(kw.get(k, 0.0), jnp.float32) for k in METRICS}
 
 
-def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
+def subgoal(cfg: LearnerConfig, extractor_params, phi: jax.Array, memory: Memory):
+    """g(s) f32[V] and the extraction's aux of one state, as ``cfg.subgoal`` says."""
+    if cfg.subgoal == "constant":
+        g = jnp.full((cfg.value_dim,), cfg.value_dim**-0.5, jnp.float32)
+        k = cfg.top_k
+        return g, {"idx": jnp.zeros((k,), jnp.int32), "weights": jnp.full((k,), 1.0 / k),
+                   "scores": jnp.zeros((k,)), "g_norm": jnp.ones(())}
+    if cfg.subgoal != "extract":
+        raise ValueError(f"subgoal must be one of {SUBGOALS}, got {cfg.subgoal!r}")
+    return subgoals.extract(extractor_params, phi, memory, cfg.top_k, cfg.eps,
+                            cfg.similarity)
+
+
+def _tpg_return(cfg: LearnerConfig, hp, batch: Batch, q_t, q_tpn):
+    """R_t of the TPG loss, f32[B], as ``cfg.tpg_return`` and ``cfg.tpg_baseline`` say."""
+    if cfg.tpg_return not in TPG_RETURNS:
+        raise ValueError(f"tpg_return must be one of {TPG_RETURNS}, got {cfg.tpg_return!r}")
+    bootstrap = q_tpn if cfg.tpg_return == "nstep" else jnp.zeros_like(q_tpn)
+    ret = _targets(cfg, hp, batch, bootstrap, 0.0)  # the task reward alone
+    if cfg.tpg_baseline:
+        ret = ret - sg(jnp.max(q_t, axis=-1))
+    return ret
+
+
+def _ours_forward(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
+    """Everything the ours loss and its diagnostics read, for a batch."""
     enc, head, tp, hp = encoder(cfg), _head(cfg), state.target_params, state.hparams
-    extract = jax.vmap(partial(subgoals.extract, k=cfg.top_k, eps=cfg.eps), (None, 0, None))
+    extract = jax.vmap(partial(subgoal, cfg), (None, 0, None))
     phi_t = enc.apply(params["encoder"], batch.obs)  # [B, H]
     # TPG direction only. The parameters, not the output, are held constant, so the
     # forward runs undifferentiated (the one-pass pool, no VJP residuals).
@@ -259,14 +298,19 @@ def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: Lea
     q_t = head.apply(params["q"], phi_t, sg(g_t))  # [B, A]
     q_tpn = head.apply(tp["q"], phi_tpn, g_tpn)
     target = _targets(cfg, hp, batch, q_tpn, hp["beta"])
-    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
-    # R_t: the n-step return of the task reward alone, bootstrapped like the target.
-    ret = _targets(cfg, hp, batch, q_tpn, 0.0)
-    if cfg.tpg_baseline:
-        ret = ret - sg(jnp.max(q_t, axis=-1))
+    ret = _tpg_return(cfg, hp, batch, q_t, q_tpn)  # R_t, from the task reward alone
     d_t = sg((phi_t - phi_tp1) @ params["extractor"]["w_v"])  # realized direction, fixed
-    tpg = jax.vmap(losses.tpg_loss, (0, 0, 0, None))(d_t, g_t, ret, cfg.eps)
-    loss = jnp.mean(td) + hp["tpg_weight"] * jnp.mean(tpg)
+    return dict(q_t=q_t, target=target, ret=ret, d_t=d_t, g_t=g_t, aux=aux)
+
+
+def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
+    f = _ours_forward(params, state, batch, memory, cfg)
+    q_t, target, g_t, aux = f["q_t"], f["target"], f["g_t"], f["aux"]
+    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
+    tpg = jax.vmap(losses.tpg_loss, (0, 0, 0, None))(f["d_t"], g_t, f["ret"], cfg.eps)
+    if cfg.subgoal == "constant":
+        tpg = jnp.zeros_like(tpg)
+    loss = jnp.mean(td) + state.hparams["tpg_weight"] * jnp.mean(tpg)
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), tpg_loss=jnp.mean(tpg),
                           q_mean=jnp.mean(q_t), target_mean=jnp.mean(target),
                           g_norm=jnp.mean(aux["g_norm"]),
@@ -304,6 +348,57 @@ def make_loss(cfg: LearnerConfig):
     if cfg.agent not in AGENTS:
         raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
     return partial(_LOSSES[cfg.agent], cfg=cfg)
+
+
+DIAGNOSTICS = ("alpha_entropy", "g_spread", "pairs_unique_frac", "guidance_share",
+               "tpg_return_mean", "tpg_return_std")
+"""Keys of the dict ``make_diagnostics`` returns (0 where an agent has no such part)."""
+
+
+def make_diagnostics(cfg: LearnerConfig):
+    """Returns ``diagnose(state, batch, memory) -> {name: f32[]}`` (names in ``DIAGNOSTICS``).
+
+    What the study reads to explain an outcome, on one batch, at log time only:
+
+    * ``alpha_entropy``: mean entropy of the top-k softmax α (log k: uniform weights).
+    * ``g_spread``: mean ‖g(s) − ḡ‖ over the batch (0: g does not depend on the state).
+    * ``pairs_unique_frac``: distinct chosen pairs / (B·k) (1/(B·k): one pair for all).
+    * ``guidance_share``: mean |β Σγ^k r^i| / (mean |Σγ^k r| + mean |β Σγ^k r^i|) over
+      the n-step windows, the part of the target's reward sum that is guidance.
+    * ``tpg_return_mean``, ``tpg_return_std``: the R_t the TPG loss weights by.
+    """
+    def diagnose(state: TrainState, batch: Batch, memory: Memory | None = None):
+        hp, zeros = state.hparams, jnp.zeros((batch.rewards.shape[0], cfg.num_actions))
+        task = jnp.abs(_targets(cfg, hp, batch, zeros, 0.0))
+        guide = jnp.abs(_targets(cfg, hp, batch._replace(rewards=jnp.zeros_like(batch.rewards)),
+                                 zeros, hp["beta"] if cfg.agent == "ours" else 0.0))
+        out = dict.fromkeys(DIAGNOSTICS, jnp.float32(0.0))
+        out["guidance_share"] = jnp.mean(guide) / jnp.maximum(
+            jnp.mean(task) + jnp.mean(guide), 1e-12)
+        if cfg.agent == "ours":
+            f = _ours_forward(state.params, state, batch, memory, cfg)
+            w, g, idx = f["aux"]["weights"], f["g_t"], f["aux"]["idx"]
+            out["alpha_entropy"] = jnp.mean(-jnp.sum(jnp.where(w > 0, w * jnp.log(
+                jnp.where(w > 0, w, 1.0)), 0.0), -1))
+            out["g_spread"] = jnp.mean(jnp.linalg.norm(g - jnp.mean(g, 0), axis=-1))
+            flat = jnp.sort(idx.reshape(-1))
+            out["pairs_unique_frac"] = (1 + jnp.sum(flat[1:] != flat[:-1])) / flat.size
+            out["tpg_return_mean"], out["tpg_return_std"] = jnp.mean(f["ret"]), jnp.std(f["ret"])
+        return {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
+
+    return diagnose
+
+
+def make_chosen(cfg: LearnerConfig):
+    """Returns ``chosen(params, obs u8[B, h, w, 1], memory) -> idx i32[B, k]``, the pairs
+    each state's sub-goal attends to (zeros for a constant g)."""
+    enc = encoder(cfg)
+
+    def chosen(params, obs, memory: Memory):
+        phi = enc.apply(params["encoder"], obs)
+        return jax.vmap(lambda p: subgoal(cfg, params["extractor"], p, memory)[1]["idx"])(phi)
+
+    return chosen
 
 
 def make_update(cfg: LearnerConfig):
@@ -345,7 +440,7 @@ def make_act(cfg: LearnerConfig):
         phi = enc.apply(params["encoder"], obs[None])[0]  # [H]
         g = jnp.zeros((cfg.value_dim,), jnp.float32)
         if cfg.agent == "ours":
-            g, _ = subgoals.extract(params["extractor"], phi, memory, cfg.top_k, cfg.eps)
+            g, _ = subgoal(cfg, params["extractor"], phi, memory)
             q = head.apply(params["q"], phi[None], g[None])[0]
         else:
             q = head.apply(params["q" if cfg.agent == "dqn" else "policy"], phi[None])[0]

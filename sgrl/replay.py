@@ -130,8 +130,13 @@ class Replay:
         """i64[S]: the number of sampleable transitions per seed (all its streams)."""
         return self.valid.reshape(self.num_seeds, -1).sum(axis=1)
 
-    def sample(self, batch_size: int) -> Batch:
+    def sample(self, batch_size: int, rngs: list[np.random.Generator] | None = None) -> Batch:
         """Draws `batch_size` n-step windows per seed, uniformly over its valid slots.
+
+        Args:
+          batch_size: B.
+          rngs: one generator per seed to draw with instead of the buffer's own (which
+            then stay untouched: a diagnostic draw does not change the training batches).
 
         Returns:
           A `Batch` of NumPy arrays with leading `[S, B]`.
@@ -142,7 +147,7 @@ class Replay:
         k, C = self.streams, self.capacity
         valid = self.valid.reshape(self.num_seeds, k * C)  # a seed's streams, end to end
         flat = np.stack([rng.choice(np.flatnonzero(v), batch_size)
-                         for rng, v in zip(self.rngs, valid, strict=True)])  # [S, B]
+                         for rng, v in zip(rngs or self.rngs, valid, strict=True)])  # [S, B]
         rows = np.arange(self.num_seeds)[:, None] * k + flat // C
         return self.gather(flat % C, rows)
 

@@ -9,8 +9,14 @@ the top-k is exact over the whole memory with the current W^k:
 
     k_i = W^k φ(ŝ_i)                         K = 16
     v_i = W^v (φ(ŝ_i) − φ(ŝ'_i))             V = 8
-    α   = softmax over the top-k of ⟨W^k φ(s), k_i⟩   (exact ``lax.top_k``)
+    α   = softmax of ⟨W^k φ(s), k_i⟩ over the top-k pairs (exact ``lax.top_k``)
     ĝ   = ReLU(Σ α_i v_i),  g = ĝ/‖ĝ‖, and g = 0 when ‖ĝ‖ < ε.
+
+The top-k chooses the pairs by a ``similarity`` of the query q = W^k φ(s) to the
+keys (``SIMILARITIES``): "dot", the largest inner products ⟨q, k_i⟩ (maximum inner
+product search), or "l2", the closest keys, −‖q − k_i‖², the paper's KD-tree; it
+orders the keys as q·k_i − ½‖k_i‖² does, one more column of the same exact top-k.
+Either way the chosen pairs are weighted by the inner product, as the paper writes.
 
 The cache is data: no gradient flows into the encoder through it.
 """
@@ -27,6 +33,8 @@ from sgrl.networks import Encoder
 
 EPS = 1e-6
 """Norms below this count as zero: g = 0 and cosines = 0 (never NaN)."""
+SIMILARITIES = ("dot", "l2")
+"""How the top-k chooses pairs: the largest ⟨q, k_i⟩, or the smallest ‖q − k_i‖."""
 
 
 @flax.struct.dataclass
@@ -173,8 +181,24 @@ def top_k_pairs(keys: jax.Array, query: jax.Array, mask: jax.Array, k: int) -> j
     return top_k_masked(keys @ query, mask, k)[1]
 
 
+def search_keys(keys: jax.Array, query: jax.Array, similarity: str = "dot"):
+    """The (keys, query) whose inner products order the pairs as ``similarity`` does.
+
+    "dot" returns them unchanged; "l2" appends −½‖k_i‖² to each key and 1 to the query,
+    so that ⟨q', k'_i⟩ = q·k_i − ½‖k_i‖² = ½(‖q‖² − ‖q − k_i‖²): the largest inner
+    product is the closest key, exactly, on the same top-k.
+    """
+    if similarity == "dot":
+        return keys, query
+    if similarity == "l2":
+        norms = -0.5 * jnp.sum(jnp.square(keys), axis=-1, keepdims=True)
+        return (jnp.concatenate([keys, norms], -1),
+                jnp.concatenate([query, jnp.ones((1,), query.dtype)]))
+    raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
+
+
 def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
-            eps: float = EPS) -> tuple[jax.Array, dict]:
+            eps: float = EPS, similarity: str = "dot") -> tuple[jax.Array, dict]:
     """The sub-goal g(s) of one state (vmap over states with ``in_axes=(None, 0, None)``).
 
     Args:
@@ -183,6 +207,7 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
       memory: a single-seed ``Memory`` with N ≥ k pairs.
       k: how many pairs to attend to (static).
       eps: ‖ĝ‖ below this gives g = 0.
+      similarity: how the top-k chooses the pairs, "dot" or "l2" (``SIMILARITIES``).
 
     Returns:
       g f32[V] (unit norm or zero) and aux: "idx" i32[k] chosen pairs, "weights"
@@ -193,7 +218,8 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     # recomputed from their own keys. Same values, and the gradient of a top-k is
     # the selection, so it is the same gradient too, but it flows through k keys,
     # not a dense [N] cotangent and two N-sized matmuls (ours' update 81 → 74 ms).
-    idx = top_k_pairs(keys(extractor_params, memory), query, memory.mask, k)
+    idx = top_k_pairs(*search_keys(keys(extractor_params, memory), query, similarity),
+                      memory.mask, k)
     valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
     top = jnp.where(valid, keys(extractor_params, memory, idx) @ query, -jnp.inf)
     # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so

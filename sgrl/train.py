@@ -35,7 +35,7 @@ from sgrl.config import Config, ConfigError, learner_agent, resolve
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
 
-TRAIN_STREAM, EVAL_STREAM, DROP_STREAM = 1, 2, 4  # host SeedSequence purposes
+TRAIN_STREAM, EVAL_STREAM, DROP_STREAM, DIAG_STREAM = 1, 2, 4, 5  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
 # The device count changes float rounding only (README, "Scale-out").
@@ -119,10 +119,16 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+# The method's choices that `Config` hands to the learner, by name (test_config checks
+# that every one exists in both with the same default).
+LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "target_period", "top_k", "similarity",
+                  "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight", "tpg_return",
+                  "tpg_baseline", "huber_delta")
+
+
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
-    return L.LearnerConfig(
-        agent=learner_agent(cfg.agent), num_actions=num_actions, lr=cfg.lr, gamma=cfg.gamma,
-        n_step=cfg.n_step, beta=cfg.beta, target_period=cfg.target_period, top_k=cfg.top_k)
+    return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
+                           **{name: getattr(cfg, name) for name in LEARNER_FIELDS})
 
 
 def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
@@ -135,7 +141,7 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     S = len(seeds)
     if cfg.agent == "dqn":
         memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
-                                      mask=np.zeros(1, bool))
+                                      mask=np.zeros(1, bool), hidden=cfg.hidden)
         return subgoals.broadcast_seeds(memory, S), None
     if not Path(cfg.expert).exists():
         raise RunError(f"expert dataset {cfg.expert} does not exist: make it with "
@@ -144,7 +150,8 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     if cfg.top_k > len(states.pairs):
         raise ConfigError(f"--top-k {cfg.top_k} exceeds the {len(states.pairs)} pairs of "
                           f"{cfg.expert}; lower it or collect more expert data")
-    memory = subgoals.broadcast_seeds(subgoals.make_memory(states.frames, states.pairs), S)
+    memory = subgoals.make_memory(states.frames, states.pairs, hidden=cfg.hidden)
+    memory = subgoals.broadcast_seeds(memory, S)
     if cfg.memory_keep < 1:
         # Each seed drops its own pairs, once, before learning starts (ours-half-data).
         keep = np.stack([np.random.default_rng(np.random.SeedSequence([s, DROP_STREAM]))
@@ -190,6 +197,12 @@ class Learner:
         self.guidance = jax.jit(mesh.shard_map(guidance, 0, 0))
         self.refresh = jax.jit(mesh.shard_map(make_refresh_seeds(lcfg), (0, axes), axes),
                                compiler_options=L.compiler_options("refresh"))
+        # Read at log time only (the study's diagnostics; sgrl.learner.make_diagnostics).
+        diagnose = jax.vmap(L.make_diagnostics(lcfg), in_axes=(0, 0, axes))
+        self.diagnose = jax.jit(mesh.shard_map(diagnose, (0, 0, axes), 0))
+        if self.uses_memory:
+            chosen = jax.vmap(L.make_chosen(lcfg), in_axes=(0, 0, axes))
+            self.chosen = jax.jit(mesh.shard_map(chosen, (0, 0, axes), 0))
 
 
 def make_refresh_seeds(lcfg: L.LearnerConfig):
@@ -305,6 +318,9 @@ class Run:
         self.train_returns: list[list[float]] = [[] for _ in self.seeds]
         self.guidance_sum = np.zeros(len(self.seeds))
         self.guidance_count = 0
+        self.action_counts = np.zeros((len(self.seeds), self.lcfg.num_actions), np.int64)
+        # Per seed, the fraction of chosen pairs that the epoch's first refresh changed.
+        self.refresh_changed: list[float] | None = None
 
     # ----------------------------------------------------------------- acting
     def streams(self, rows: np.ndarray) -> np.ndarray:
@@ -327,6 +343,8 @@ class Run:
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
+        rows = np.repeat(np.arange(len(self.seeds)), self.k)
+        np.add.at(self.action_counts, (rows, actions), 1)
         ended = term | trunc
         if self.learner.uses_memory:
             self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
@@ -381,9 +399,33 @@ class Run:
         self.update_metrics.append(metrics)
 
     def refresh_memory(self) -> None:
+        probe = None
+        if self.refresh_changed is None and not self.mesh.any(self.replay.size().min() < 1):
+            # The epoch's first refresh: which chosen pairs of a batch of states it changes.
+            probe = self.mesh.shard(self.diagnostic_batch(tag=1).obs)
+            before = self.mesh.local(self.learner.chosen(self.state.params, probe, self.memory))
         with self.timed("refresh_time"):
             self.memory = self.learner.refresh(self.state.params, self.memory)
             jax.block_until_ready(self.memory.cache)
+        if probe is not None:
+            after = self.mesh.local(self.learner.chosen(self.state.params, probe, self.memory))
+            kept = (np.asarray(before)[..., :, None] == np.asarray(after)[..., None, :]).any(-1)
+            self.refresh_changed = (1.0 - kept.mean(axis=(1, 2))).tolist()
+
+    def diagnostic_batch(self, tag: int = 0) -> L.Batch:
+        """A replay batch drawn with its own generators (a function of the seed, the step
+        and `tag`), so diagnostics never change the training batches."""
+        rngs = [np.random.default_rng(np.random.SeedSequence([s, DIAG_STREAM, self.t, tag]))
+                for s in self.seeds]
+        return self.replay.sample(self.cfg.batch_size, rngs)
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        """`sgrl.learner.DIAGNOSTICS` on one diagnostic batch, per seed ({} before data)."""
+        if self.mesh.any(self.replay.size().min() < 1):
+            return {}
+        out = self.learner.diagnose(self.state, self.mesh.shard(self.diagnostic_batch()),
+                                    self.memory)
+        return {k: np.asarray(v) for k, v in self.mesh.local(out).items()}
 
     @contextlib.contextmanager
     def timed(self, name: str):
@@ -451,6 +493,8 @@ class Run:
             for name in stacked[0]:
                 means[name] = np.mean(np.stack([np.asarray(m[name]) for m in stacked]), 0)
         guidance = self.guidance_sum / max(1, self.guidance_count / len(self.seeds))
+        diagnostics = self.diagnostics()
+        actions = self.action_counts / np.maximum(1, self.action_counts.sum(1, keepdims=True))
         env_steps = cfg.steps_per_epoch
         train_restarts = self.train_envs.per_seed(self.train_envs.restarts)
         lines = []
@@ -465,6 +509,10 @@ class Run:
                         guidance_mean=float(guidance[i]),
                         env_restarts=int(train_restarts[i] + self.eval_envs.restarts[i]))
             line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
+            line.update({k: float(v[i]) for k, v in diagnostics.items()})
+            line.update(train_action_frac=[round(float(x), 4) for x in actions[i]],
+                        refresh_pairs_changed=(None if self.refresh_changed is None
+                                               else float(self.refresh_changed[i])))
             line.update(epoch_time=epoch_time, wall_time=wall_time,
                         env_steps_per_s=env_steps * cfg.seeds / epoch_time,
                         updates_per_s=len(self.update_metrics) * cfg.seeds / epoch_time,
@@ -484,6 +532,7 @@ class Run:
                                for m in self.update_metrics],
             "train_returns": self.train_returns,
             "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
+            "action_counts": self.action_counts.tolist(), "refresh_changed": self.refresh_changed,
             "pending": self.pending.tolist(),
             "prev_phi": None if self.prev_phi is None else self.mesh.local(self.prev_phi).tolist(),
             "prev_g": None if self.prev_g is None else self.mesh.local(self.prev_g).tolist(),
@@ -522,6 +571,9 @@ class Run:
         self.train_returns = host["train_returns"]
         self.guidance_sum = np.asarray(host["guidance_sum"])
         self.guidance_count = host["guidance_count"]
+        if "action_counts" in host:  # (absent from checkpoints older than the diagnostics)
+            self.action_counts = np.asarray(host["action_counts"], np.int64)
+            self.refresh_changed = host["refresh_changed"]
         self.pending = np.asarray(host["pending"], bool)
         # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
         as_f32 = lambda x: None if x is None else jnp.asarray(  # noqa: E731

@@ -1,0 +1,203 @@
+"""`make study`: why `ours` learns slower or faster than `dqn` — arms × tasks × seeds, resumable.
+
+    python -m experiments.study run --stage screen [--tasks basic] [--arms ours,dqn]
+    python -m experiments.study run --stage confirm --arms dqn,ours,ours-l2
+    python -m experiments.study report          # results/study.md, .json, study_<task>.png
+
+A **unit** is one (task, arm, seed): one seed trained alone, so a unit finishes well
+inside a working session and its small files can be committed as soon as it ends.
+It trains in `runs/study/<task>/<arm>/seed<k>` (checkpoints: a killed unit resumes
+there) and, once finished, its `config.json`, `metrics.jsonl` and `unit.json` (the
+commit it ran on, the expert file's SHA-256, its wall time) are copied to
+`results/study/<task>/<arm>/seed<k>/`. `run` skips every unit whose `unit.json` exists,
+so the same command continues a grid on any machine that has the committed files.
+`report` reads only those files: it rebuilds the study's tables without training.
+
+**Stages.** Screening trains every arm on seeds 0–2; confirmation trains the arms that
+matter on seeds 10–19, which screening never used, so that no verdict is chosen and
+tested on the same data. `dqn` and `ours` are part of every stage: every comparison is
+on the same code, seeds and expert data.
+
+**Schedule** (``SCHEDULE``): the `cpu` preset (one update per 2 environment steps,
+ε × 0.9 per epoch, 5 evaluation episodes) for 30 epochs, 3,000 updates. On this
+2-core machine an `ours` unit takes about 7 minutes and a `dqn` unit about 5; in the
+`cpu` preset's 3-seed runs `dqn` first scored above 0 on basic at epochs 17–24, so 30
+epochs cover the part of the curve where "faster" is decided (docs/experiments.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+from sgrl.config import Config, ConfigError, preset, resolve
+
+# name -> (agent, Config overrides, what the arm tests). Defaults are the paper's reading.
+ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "dqn": ("dqn", {}, "the baseline"),
+    "ours": ("ours", {}, "the method as DESIGN.md reads the paper"),
+    "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
+    "ours-frozen": ("ours", {"tpg_weight": 0.0}, "the extractor never trains (TPG off)"),
+    "ours-const-g": ("ours", {"subgoal": "constant", "beta": 0.0},
+                     "g = 1/√V, β = 0: the factorized head alone (should match dqn)"),
+    "ours-l2": ("ours", {"similarity": "l2"}, "top-k by the closest keys (the paper's KD-tree)"),
+    "ours-baseline": ("ours", {"tpg_baseline": True}, "TPG on R_t − max_a Q(s_t, a)"),
+    "ours-task-return": ("ours", {"tpg_return": "task"},
+                         "TPG on the window's task rewards, no guidance-trained bootstrap"),
+    "ours-beta0.05": ("ours", {"beta": 0.05}, "a 10× smaller guidance weight"),
+    "ours-refresh20": ("ours", {"memory_refresh": 20}, "the memory re-encoded every 20 updates"),
+}
+STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
+TASKS = ("basic", "defend_center")
+SCHEDULE = dict(epochs=30)
+"""Overrides of the `cpu` preset for every unit (the module docstring says why)."""
+ROOT, RESULTS = Path("runs/study"), Path("results/study")
+UNIT_FILES = ("config.json", "metrics.jsonl")
+
+
+@dataclass(frozen=True)
+class Args:
+    """Run (or resume) the study's units, or rebuild its report from the committed files."""
+
+    command: tyro.conf.Positional[str] = "run"
+    """`run` (train the missing units of a stage, then report) or `report`."""
+    stage: str = "screen"
+    """`screen` (seeds 0-2) or `confirm` (seeds 10-19)."""
+    tasks: str = ",".join(TASKS)
+    """Comma-separated tasks."""
+    arms: str = "all"
+    """Comma-separated arm names (`ARMS`), or `all`."""
+    seeds: str = ""
+    """Seeds to run instead of the stage's, e.g. `0,1,2`."""
+    max_units: int = 0
+    """Stop after this many units (0: all of them)."""
+    results: str = str(RESULTS)
+    """Where finished units' files are (and `report` reads them)."""
+    out: str = "results"
+    """Where study.md, study.json and the plots go."""
+
+
+def parse_names(text: str, valid, what: str) -> list[str]:
+    names = list(valid) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in valid]
+    if bad or not names:
+        raise ConfigError(f"unknown {what} {', '.join(bad) or repr(text)}; choose from "
+                          f"{', '.join(valid)}" + (" or all" if what == "arm" else ""))
+    return names
+
+
+def unit_config(task: str, arm: str, seed: int) -> Config:
+    """The resolved config of one unit."""
+    agent, overrides, _ = ARMS[arm]
+    cfg = dataclasses.replace(
+        preset("cpu"), task=task, agent=agent, seeds=1, seed=seed, plot=False,
+        run_dir=str(ROOT / task / arm / f"seed{seed}"), **SCHEDULE, **overrides)
+    return resolve(cfg)
+
+
+def unit_dir(results: Path, task: str, arm: str, seed: int) -> Path:
+    return results / task / arm / f"seed{seed}"
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "sgrl"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return out + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def run_unit(cfg: Config, arm: str, results: Path) -> None:
+    """Trains (or resumes) one unit and copies its small files to `results`."""
+    from sgrl.train import train
+
+    start = time.perf_counter()
+    train(cfg)
+    dest = unit_dir(results, cfg.task, arm, cfg.seed)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in UNIT_FILES:
+        shutil.copy2(Path(cfg.run_dir) / name, dest / name)
+    expert = Path(cfg.expert)
+    info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": _commit(),
+            "expert": str(expert), "expert_sha256": _sha256(expert) if expert.exists() else None,
+            "wall_s_this_call": round(time.perf_counter() - start, 1)}
+    (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")  # last: marks it done
+
+
+def ensure_expert(task: str, path: Path) -> None:
+    from sgrl import experts
+
+    if not path.exists():
+        print(f"[study] collecting the scripted expert dataset -> {path}", flush=True)
+        experts.run(experts.Args(task=task, profile="paper", expert="scripted", out=path))
+
+
+def run(args: Args) -> int:
+    tasks = parse_names(args.tasks, TASKS, "task")
+    arms = parse_names(args.arms, tuple(ARMS), "arm")
+    if args.stage not in STAGES:
+        raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
+    try:
+        seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
+                 else list(STAGES[args.stage]))
+    except ValueError:
+        raise ConfigError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    units = [(t, a, s) for t in tasks for s in seeds for a in arms]
+    configs = {u: unit_config(*u) for u in units}  # every config is checked before any work
+    results = Path(args.results)
+    todo = [u for u in units if not (unit_dir(results, *u) / "unit.json").exists()]
+    print(f"[study] {args.stage}: {len(units) - len(todo)} of {len(units)} units done, "
+          f"{len(todo)} to run", flush=True)
+    for n, (task, arm, seed) in enumerate(todo[:args.max_units or None]):
+        cfg = configs[(task, arm, seed)]
+        if cfg.agent != "dqn":
+            ensure_expert(task, Path(cfg.expert))
+        print(f"[study] unit {n + 1}/{len(todo)}: {task} {arm} seed {seed}", flush=True)
+        run_unit(cfg, arm, results)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sgrl.train import RunError, Stopped
+
+    args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make study")
+    try:
+        if args.command not in ("run", "report"):
+            raise ConfigError(f"unknown command {args.command!r}; choose run or report")
+        if args.command == "run":
+            run(args)
+        from experiments import study_report
+
+        study_report.write(Path(args.results), Path(args.out))
+    except (ConfigError, RunError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Stopped as e:
+        print(f"sgrl: {e}", file=sys.stderr)
+        return 128 + e.signum
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
