@@ -264,3 +264,40 @@ def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
     assert np.isfinite(history).all()
     first, last = history[:20].mean(), history[-30:].mean()
     assert last * 10 <= first, f"TD loss {first:.4f} → {last:.4f}: less than 10× lower"
+
+
+@pytest.mark.parametrize("over", [
+    dict(similarity="l2"), dict(subgoal="constant", beta=0.0), dict(tpg_return="task"),
+    dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None)])
+def test_method_choices_update_and_diagnose(memory, over):
+    """Each study arm's learner runs an update and its diagnostics, finite, in their ranges."""
+    cfg = dataclasses.replace(CFG, **over)
+    state = init(jax.random.key(3), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(3))
+    new, metrics = jax.jit(learner.make_update(cfg))(state, batch, memory)
+    diag = jax.jit(learner.make_diagnostics(cfg))(new, batch, memory)
+    assert set(diag) == set(learner.DIAGNOSTICS)
+    assert all(np.isfinite(float(v)) for v in [*metrics.values(), *diag.values()])
+    assert 0.0 <= float(diag["guidance_share"]) <= 1.0
+    assert 0.0 <= float(diag["alpha_entropy"]) <= np.log(cfg.top_k) + 1e-5
+    assert 0.0 < float(diag["pairs_unique_frac"]) <= 1.0
+    if cfg.subgoal == "constant":  # g does not depend on the state, and TPG does nothing
+        assert float(diag["g_spread"]) < 1e-6 and float(metrics["tpg_loss"]) == 0.0
+        assert _leaves_zero(jax.tree.map(lambda a, b: a - b, new.params["extractor"],
+                                         state.params["extractor"]))
+    else:
+        assert float(diag["g_spread"]) > 0.0
+
+
+def test_l2_similarity_chooses_the_closest_keys():
+    """similarity="l2" picks the keys nearest the query, exactly; "dot" the largest ⟨q, k⟩."""
+    rng = np.random.default_rng(0)
+    keys = jnp.asarray(rng.normal(size=(50, 4)) * rng.uniform(0.1, 5.0, (50, 1)), jnp.float32)
+    q = jnp.asarray(rng.normal(size=4), jnp.float32)
+    mask = jnp.ones(50, bool)
+    near = subgoals.top_k_pairs(*subgoals.search_keys(keys, q, "l2"), mask, 5)
+    dot = subgoals.top_k_pairs(*subgoals.search_keys(keys, q, "dot"), mask, 5)
+    dist = np.linalg.norm(np.asarray(keys) - np.asarray(q), axis=1)
+    np.testing.assert_array_equal(np.sort(np.asarray(near)), np.sort(np.argsort(dist)[:5]))
+    np.testing.assert_array_equal(np.asarray(dot), np.argsort(-(np.asarray(keys) @ np.asarray(q)))[:5])
+    assert set(np.asarray(near).tolist()) != set(np.asarray(dot).tolist())
