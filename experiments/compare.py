@@ -13,10 +13,12 @@ compares them over the epochs that every seed of both has logged, E. Per seed:
   expert's, `experiments.report.ANCHORS`), or "never" within E.
 
 For AUC and last 5 it gives each agent's mean over seeds and the difference A − B
-with a 95% percentile bootstrap interval (seeds resampled with replacement within
-each agent, 10,000 resamples, seeded). Writes `<out>/compare_<task>.md` and `.json`
-(every per-seed number and its source file). With 3 seeds the interval is coarse;
-it says whether the difference is larger than the spread between seeds.
+with n, Welch's 95% t-interval and p, a permutation p-value, and a 95% percentile
+bootstrap interval beside them (``experiments.stats``). Writes
+`<out>/compare_<task>.md` and `.json` (every per-seed number and its source file).
+With 3 seeds against 3 the exact permutation test cannot go below p = 0.1, and the
+bootstrap underestimates the spread: a difference is called significant only where
+Welch's test and the permutation test both give p < 0.05.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import stats
 from experiments.report import ANCHORS
 from sgrl.logs import read_metrics
 
@@ -45,7 +48,6 @@ class Args:
     """Where compare_<task>.md/.json go."""
     threshold: float | None = None
     """Return that counts as learned (None: halfway from random to the scripted expert)."""
-    reps: int = 10_000
     seed: int = 0
 
 
@@ -64,16 +66,6 @@ def common_epochs(*runs: dict[int, dict[int, float]]) -> int:
     while per_seed and all(E in s for s in per_seed):
         E += 1
     return E
-
-
-def diff_interval(a: np.ndarray, b: np.ndarray, reps: int, seed: int) -> tuple[float, float]:
-    """95% percentile bootstrap interval of mean(a) − mean(b), seeds resampled per agent."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xC0]))
-    ia = rng.integers(len(a), size=(reps, len(a)))
-    ib = rng.integers(len(b), size=(reps, len(b)))
-    boots = a[ia].mean(1) - b[ib].mean(1)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return float(lo), float(hi)
 
 
 def compare(args: Args) -> dict:
@@ -100,34 +92,39 @@ def compare(args: Args) -> dict:
               "sources": {n: str(d / "metrics.jsonl") for n, d in dirs.items()}}
     for key in ("auc", "last5"):
         a, b = (np.array(per_seed[n][key]) for n in (args.a, args.b))
-        result[key] = {"a_mean": float(a.mean()), "b_mean": float(b.mean()),
-                       "diff": float(a.mean() - b.mean()),
-                       "ci95": diff_interval(a, b, args.reps, args.seed)}
+        result[key] = stats.difference(a, b, seed=args.seed)
+        result[key]["significant"] = stats.significant(result[key])
     return result
 
 
 def markdown(r: dict, args: Args) -> str:
     a, b = args.a, args.b
     never = lambda xs: ", ".join("never" if x is None else str(x) for x in xs)  # noqa: E731
-    rows = [f"| measure (per seed: mean over seeds) | `{a}` | `{b}` | {a} − {b} [95% CI] |",
-            "|---|---:|---:|---:|"]
+    rows = [f"| measure (per seed: mean over seeds) | `{a}` | `{b}` | {a} − {b} [Welch 95%] "
+            "| Welch p | permutation p | bootstrap 95% |", "|---|---:|---:|---:|---:|---:|---:|"]
     for key, label in (("auc", f"mean eval return, epochs 0–{r['epochs'] - 1} (AUC)"),
                        ("last5", f"mean eval return, epochs {max(0, r['epochs'] - 5)}–"
                                  f"{r['epochs'] - 1}")):
         x = r[key]
-        rows.append(f"| {label} | {x['a_mean']:.1f} | {x['b_mean']:.1f} | {x['diff']:+.1f} "
-                    f"[{x['ci95'][0]:+.1f}, {x['ci95'][1]:+.1f}] |")
+        (lo, hi), (b_lo, b_hi) = x["welch_ci95"], x["bootstrap_ci95"]
+        rows.append(f"| {label} | {x['mean_a']:.1f} | {x['mean_b']:.1f} | {x['diff']:+.1f} "
+                    f"[{lo:+.1f}, {hi:+.1f}] | {x['welch_p']:.3f} | {x['perm_p']:.3f} "
+                    f"({x['perm']}) | [{b_lo:+.1f}, {b_hi:+.1f}] |")
     rows.append(f"| first epoch with eval return ≥ {r['threshold']:.1f}, per seed | "
                 f"{never(r['per_seed'][a]['epochs_to_threshold'])} | "
-                f"{never(r['per_seed'][b]['epochs_to_threshold'])} | |")
+                f"{never(r['per_seed'][b]['epochs_to_threshold'])} | | | | |")
     seeds = "\n".join(f"- `{n}` seeds {p['seeds']}: AUC {', '.join(f'{v:.1f}' for v in p['auc'])}"
                       f"; last 5 {', '.join(f'{v:.1f}' for v in p['last5'])}"
                       for n, p in r["per_seed"].items())
     src = "\n".join(f"- `{s}`" for s in r["sources"].values())
     return (f"# {r['task']}: does `{a}` learn faster than `{b}`?\n\n"
-            f"Over the {r['epochs']} epochs that every seed of both has logged. "
-            "Intervals: 95% percentile bootstrap of the difference of means, seeds "
-            f"resampled within each agent ({args.reps} resamples).\n\n" + "\n".join(rows)
+            f"Over the {r['epochs']} epochs that every seed of both has logged; n = "
+            f"{r['auc']['n_a']} (`{a}`) and {r['auc']['n_b']} (`{b}`) seeds. Intervals: "
+            "Welch's 95% t-interval of the difference of means; two-sided permutation "
+            "p-value; the 95% percentile bootstrap (seeds resampled within each agent) "
+            "beside them, which alone decides nothing. Significant (Welch and permutation "
+            "p < 0.05): AUC " + ("yes" if r["auc"]["significant"] else "no") + ", last 5 "
+            + ("yes" if r["last5"]["significant"] else "no") + ".\n\n" + "\n".join(rows)
             + f"\n\nPer seed:\n{seeds}\n\nSources:\n{src}\n\n"
             f"Made by `python -m experiments.compare --runs {args.runs} --task {r['task']}`.\n")
 

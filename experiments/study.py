@@ -83,6 +83,13 @@ class Args:
     """Stop after this many units (0: all of them)."""
     results: str = str(RESULTS)
     """Where finished units' files are (and `report` reads them)."""
+    root: str = str(ROOT)
+    """Where units train (their checkpoints): <root>/<task>/<arm>/seed<k>."""
+    preset: str = "cpu"
+    """The preset under `SCHEDULE` (`smoke` makes a seconds-long unit, for tests)."""
+    expert_dir: str = "data/experts"
+    """Where the scripted expert datasets are (<task>-paper-scripted.npz; collected when
+    missing). Every arm of a task reads the same file."""
     out: str = "results"
     """Where study.md, study.json and the plots go."""
 
@@ -96,12 +103,16 @@ def parse_names(text: str, valid, what: str) -> list[str]:
     return names
 
 
-def unit_config(task: str, arm: str, seed: int) -> Config:
-    """The resolved config of one unit."""
+def unit_config(task: str, arm: str, seed: int, root: Path = ROOT, base: str = "cpu",
+                expert_dir: Path = Path("data/experts")) -> Config:
+    """The resolved config of one unit (`base`: the preset under `SCHEDULE`; the study's
+    units use `cpu`, the tests `smoke`, whose own epochs stand)."""
     agent, overrides, _ = ARMS[arm]
+    schedule = SCHEDULE if base == "cpu" else {}
     cfg = dataclasses.replace(
-        preset("cpu"), task=task, agent=agent, seeds=1, seed=seed, plot=False,
-        run_dir=str(ROOT / task / arm / f"seed{seed}"), **SCHEDULE, **overrides)
+        preset(base), task=task, agent=agent, seeds=1, seed=seed, plot=False,
+        run_dir=str(Path(root) / task / arm / f"seed{seed}"),
+        expert=str(Path(expert_dir) / f"{task}-paper-scripted.npz"), **schedule, **overrides)
     return resolve(cfg)
 
 
@@ -164,7 +175,9 @@ def run(args: Args) -> int:
     except ValueError:
         raise ConfigError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     units = [(t, a, s) for t in tasks for s in seeds for a in arms]
-    configs = {u: unit_config(*u) for u in units}  # every config is checked before any work
+    # Every config is checked before any work.
+    configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
+                              expert_dir=Path(args.expert_dir)) for u in units}
     results = Path(args.results)
     todo = [u for u in units if not (unit_dir(results, *u) / "unit.json").exists()]
     print(f"[study] {args.stage}: {len(units) - len(todo)} of {len(units)} units done, "

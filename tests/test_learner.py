@@ -299,5 +299,6 @@ def test_l2_similarity_chooses_the_closest_keys():
     dot = subgoals.top_k_pairs(*subgoals.search_keys(keys, q, "dot"), mask, 5)
     dist = np.linalg.norm(np.asarray(keys) - np.asarray(q), axis=1)
     np.testing.assert_array_equal(np.sort(np.asarray(near)), np.sort(np.argsort(dist)[:5]))
-    np.testing.assert_array_equal(np.asarray(dot), np.argsort(-(np.asarray(keys) @ np.asarray(q)))[:5])
+    scores = np.asarray(keys) @ np.asarray(q)
+    np.testing.assert_array_equal(np.asarray(dot), np.argsort(-scores)[:5])
     assert set(np.asarray(near).tolist()) != set(np.asarray(dot).tolist())

@@ -1,0 +1,241 @@
+"""The study's report, rebuilt from the committed unit files alone (no training, no engine).
+
+    python -m experiments.study report      # or: make study-report
+
+Reads `results/study/<task>/<arm>/seed<k>/{config.json, metrics.jsonl, unit.json}` and
+writes `results/study.md`, `results/study.json` and `results/study_<task>.png`.
+
+Per unit (one seed): **AUC**, the mean evaluation return over all its epochs (the area
+under the learning curve: "faster" without a threshold), and **final**, the mean of its
+last five epochs. Per stage (screening seeds and confirmation seeds apart, so that no
+verdict is tested on the data that chose it), task and arm: every seed's numbers, and
+the difference to `dqn` — and for the hypotheses, to `ours` — with n, Welch's
+t-interval and p, the permutation p and the bootstrap interval (``experiments.stats``);
+the IQM where n ≥ 5. A verdict reads "supported" only where both Welch's test and the
+permutation test give p < 0.05 on every task, "contradicted" where they do so against
+it, and "open" otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments import stats
+from experiments.report import ANCHORS, iqm
+from experiments.study import ARMS, STAGES, TASKS
+from sgrl.logs import read_metrics
+
+DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
+               "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
+               "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm")
+# (hypothesis, the arm whose change tests it, against which arm, the direction that
+# supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
+HYPOTHESES = (
+    ("H1 the guidance reward swamps the task reward and feeds itself", "ours-no-guidance",
+     "ours", +1),
+    ("H1 (a smaller guidance weight)", "ours-beta0.05", "ours", +1),
+    ("H1 (TPG's return without the guidance-trained bootstrap)", "ours-task-return", "ours", +1),
+    ("H2 TPG needs a baseline", "ours-baseline", "ours", +1),
+    ("H3 inner-product top-k ignores the state; the closest keys do better", "ours-l2",
+     "ours", +1),
+    ("H4 g moves under the Q head (a fresher cache helps)", "ours-refresh20", "ours", +1),
+    ("H4 (a constant g removes the harm)", "ours-const-g", "ours", +1),
+    ("H4 (an untrained, fixed extractor does no worse)", "ours-frozen", "ours", +1),
+)
+
+
+def stage_of(seed: int) -> str:
+    return next((name for name, seeds in STAGES.items() if seed in seeds), "other")
+
+
+def load_units(results: Path) -> list[dict[str, Any]]:
+    """Every finished unit: its task, arm, seed, stage, curve and last-epoch diagnostics."""
+    units = []
+    for info_path in sorted(results.glob("*/*/seed*/unit.json")):
+        info = json.loads(info_path.read_text())
+        lines = sorted(read_metrics(info_path.parent / "metrics.jsonl"),
+                       key=lambda m: m["epoch"])
+        if not lines:
+            continue
+        curve = np.array([m["eval_return_mean"] for m in lines])
+        late = lines[len(lines) // 2:]  # the diagnostics of the second half of training
+        diag = {k: float(np.mean([m[k] for m in late if m.get(k) is not None]))
+                for k in DIAGNOSTICS if any(m.get(k) is not None for m in late)}
+        units.append(dict(task=info["task"], arm=info["arm"], seed=info["seed"],
+                          stage=stage_of(info["seed"]), commit=info.get("commit"),
+                          curve=curve.tolist(), auc=float(curve.mean()),
+                          final=float(curve[-5:].mean()), diagnostics=diag,
+                          actions=lines[-1].get("train_action_frac"),
+                          epoch_time=float(np.sum([m["epoch_time"] for m in lines]))))
+    return units
+
+
+def cells(units) -> dict[tuple[str, str, str], list[dict]]:
+    out: dict[tuple[str, str, str], list[dict]] = {}
+    for u in units:
+        out.setdefault((u["stage"], u["task"], u["arm"]), []).append(u)
+    for v in out.values():
+        v.sort(key=lambda u: u["seed"])
+    return out
+
+
+def compare(cell_a, cell_b) -> dict[str, Any]:
+    return {m: stats.difference([u[m] for u in cell_a], [u[m] for u in cell_b])
+            for m in ("auc", "final")}
+
+
+def build(results: Path) -> dict[str, Any]:
+    units = load_units(results)
+    by = cells(units)
+    table, verdicts = [], []
+    for (stage, task, arm), us in sorted(by.items()):
+        row = dict(stage=stage, task=task, arm=arm, seeds=[u["seed"] for u in us],
+                   auc=[u["auc"] for u in us], final=[u["final"] for u in us],
+                   diagnostics={k: float(np.mean([u["diagnostics"][k] for u in us
+                                                  if k in u["diagnostics"]]))
+                                for k in DIAGNOSTICS if any(k in u["diagnostics"] for u in us)},
+                   iqm_auc=iqm([u["auc"] for u in us]) if len(us) >= 5 else None)
+        if arm != "dqn" and (stage, task, "dqn") in by:
+            row["vs_dqn"] = compare(us, by[(stage, task, "dqn")])
+        table.append(row)
+    for stage in STAGES:
+        for text, arm, base, sign in HYPOTHESES:
+            per_task = {t: compare(by[(stage, t, arm)], by[(stage, t, base)])["auc"]
+                        for t in TASKS if (stage, t, arm) in by and (stage, t, base) in by}
+            if not per_task:
+                continue
+            sig = [stats.significant(d) for d in per_task.values()]
+            up = [sign * d["diff"] > 0 for d in per_task.values()]
+            verdict = ("supported" if all(sig) and all(up) and len(per_task) == len(TASKS)
+                       else "contradicted" if all(sig) and not any(up) else "open")
+            verdicts.append(dict(stage=stage, hypothesis=text, arm=arm, against=base,
+                                 verdict=verdict, auc=per_task))
+    return {"units": units, "table": table, "verdicts": verdicts}
+
+
+def _fmt_diff(d: dict) -> str:
+    lo, hi = d["welch_ci95"]
+    b_lo, b_hi = d["bootstrap_ci95"]
+    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {d['welch_p']:.3f} | "
+            f"{d['perm_p']:.3f} | [{b_lo:+.1f}, {b_hi:+.1f}]")
+
+
+def markdown(report: dict[str, Any]) -> str:
+    units, table = report["units"], report["table"]
+    commits = sorted({u["commit"] for u in units if u["commit"]})
+    out = ["# The study: why `ours` learns slower or faster than `dqn`", "",
+           f"{len(units)} finished units (one seed each) from `results/study/`, on commit(s) "
+           f"{', '.join(f'`{c}`' for c in commits) or '—'}. Schedule: "
+           "`experiments/study.py` (`SCHEDULE`). AUC = mean evaluation return over all "
+           "epochs (5 episodes each, ε = 0.05); final = mean of the last 5 epochs. "
+           "Differences are arm − `dqn` on the same stage's seeds: Welch's 95% t-interval "
+           "and p, the permutation p (exact where every relabelling can be enumerated), "
+           "and the 95% percentile bootstrap (seeds resampled), which alone decides "
+           "nothing. n is the number of seeds in each cell.", "",
+           "Rebuilt from the committed files by `make study-report`.", ""]
+    for stage in STAGES:
+        rows = [r for r in table if r["stage"] == stage]
+        if not rows:
+            continue
+        out += [f"## Stage `{stage}` (seeds {STAGES[stage].start}–{STAGES[stage].stop - 1})", ""]
+        for task in TASKS:
+            trows = [r for r in rows if r["task"] == task]
+            if not trows:
+                continue
+            out += [f"### {task}", "",
+                    "| arm | n | AUC (per seed) | AUC mean | final mean | AUC − dqn [Welch 95%] "
+                    "| Welch p | perm. p | bootstrap 95% |",
+                    "|---|---:|---|---:|---:|---|---:|---:|---|"]
+            for r in trows:
+                d = r.get("vs_dqn")
+                diff = _fmt_diff(d["auc"]) if d else "— | — | — | —"
+                out.append(f"| `{r['arm']}` | {len(r['seeds'])} | "
+                           f"{', '.join(f'{x:.1f}' for x in r['auc'])} | "
+                           f"{np.mean(r['auc']):.1f} | {np.mean(r['final']):.1f} | {diff} |")
+            out += ["", f"![{task}](study_{task}.png)", "",
+                    "Diagnostics (mean over seeds of each seed's second-half mean):", "",
+                    "| arm | " + " | ".join(DIAGNOSTICS) + " |",
+                    "|---|" + "---:|" * len(DIAGNOSTICS)]
+            for r in trows:
+                out.append(f"| `{r['arm']}` | " + " | ".join(
+                    f"{r['diagnostics'][k]:.3g}" if k in r["diagnostics"] else "—"
+                    for k in DIAGNOSTICS) + " |")
+            out.append("")
+        vs = [v for v in report["verdicts"] if v["stage"] == stage]
+        if vs:
+            out += [f"### Hypotheses, stage `{stage}` (AUC, arm − against)", "",
+                     "| hypothesis | arm − against | verdict | per task: diff [Welch 95%], "
+                     "Welch p, perm. p |", "|---|---|---|---|"]
+            for v in vs:
+                per = "; ".join(
+                    f"{t} {d['diff']:+.1f} [{d['welch_ci95'][0]:+.1f}, {d['welch_ci95'][1]:+.1f}]"
+                    f", {d['welch_p']:.3f}, {d['perm_p']:.3f} (n {d['n_a']}/{d['n_b']})"
+                    for t, d in v["auc"].items())
+                out.append(f"| {v['hypothesis']} | `{v['arm']}` − `{v['against']}` | "
+                           f"**{v['verdict']}** | {per} |")
+            out += ["", "H5 (runs too short and too few) is not an arm: the confirmation "
+                    "stage's 10 seeds answer its second half; its first needs a longer "
+                    "schedule.", ""]
+    return "\n".join(out) + "\n"
+
+
+def plot(report: dict[str, Any], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for task in TASKS:
+        units = [u for u in report["units"] if u["task"] == task]
+        if not units:
+            continue
+        arms = [a for a in ARMS if any(u["arm"] == a for u in units)]
+        cols = min(5, len(arms))
+        rows = -(-len(arms) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), sharey=True,
+                                 squeeze=False)
+        dqn = [u["curve"] for u in units if u["arm"] == "dqn"]
+        lo, hi = ANCHORS[task]
+        for ax, arm in zip(axes.flat, arms, strict=False):
+            curves = [u["curve"] for u in units if u["arm"] == arm]
+            for c in curves:
+                ax.plot(c, lw=0.6, alpha=0.45, color="C0")
+            E = min(len(c) for c in curves)
+            ax.plot(np.mean([c[:E] for c in curves], 0), lw=2, color="C0", label=arm)
+            if dqn and arm != "dqn":
+                Ed = min(len(c) for c in dqn)
+                ax.plot(np.mean([c[:Ed] for c in dqn], 0), lw=1.2, color="0.4", ls="--",
+                        label="dqn mean")
+            ax.axhline(hi, color="C2", lw=0.8, ls=":", label="scripted expert")
+            ax.axhline(lo, color="C3", lw=0.8, ls=":", label="random")
+            ax.set_title(f"{arm} (n={len(curves)})", fontsize=9)
+            ax.tick_params(labelsize=7)
+        for ax in list(axes.flat)[len(arms):]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize=6, loc="lower right")
+        fig.supxlabel("epoch", fontsize=8)
+        fig.supylabel("eval return", fontsize=8)
+        fig.suptitle(f"{task}: every seed (thin), the mean (thick), dqn's mean (dashed)",
+                     fontsize=10)
+        fig.tight_layout()
+        path = out / f"study_{task}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def write(results: Path, out: Path) -> dict[str, Any]:
+    """Writes study.md, study.json and the plots under `out`; returns the report."""
+    report = build(results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "study.md").write_text(markdown(report))
+    plot(report, out)
+    print(f"[study] {len(report['units'])} units -> {out / 'study.md'}", flush=True)
+    return report

@@ -1,0 +1,115 @@
+"""The study: its statistics against hand computations, its report from unit files, and
+one real unit end to end (train, copy, skip on the second call)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import stats, study, study_report
+
+
+def test_welch_interval_matches_the_welch_satterthwaite_formula():
+    a, b = np.array([1.0, 2.0, 4.0, 7.0]), np.array([3.0, 5.0, 6.0, 9.0, 12.0])
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    from scipy import stats as sps
+
+    half = sps.t.ppf(0.975, df) * math.sqrt(va + vb)
+    lo, hi, p = stats.welch_interval(a, b)
+    d = a.mean() - b.mean()
+    assert lo == pytest.approx(d - half) and hi == pytest.approx(d + half)
+    assert p == pytest.approx(2 * sps.t.sf(abs(d) / math.sqrt(va + vb), df))
+
+
+def test_exact_permutation_of_three_against_three_cannot_go_below_a_tenth():
+    p, kind = stats.permutation_p([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
+    assert kind == "exact" and p == pytest.approx(0.1)  # 2 of the C(6,3) = 20 labellings
+    d = stats.difference([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
+    assert d["welch_p"] < 0.05 and not stats.significant(d)  # the permutation test says no
+
+
+def test_monte_carlo_permutation_and_bootstrap_on_ten_seeds():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 1.0, 10), rng.normal(0.0, 1.0, 10)
+    d = stats.difference(a, b)
+    assert d["perm"] == "monte carlo" and d["n_a"] == d["n_b"] == 10
+    lo, hi = d["bootstrap_ci95"]
+    assert lo < d["diff"] < hi
+    same = stats.difference(a, a + 0.0)
+    assert same["perm_p"] == pytest.approx(1.0) and not stats.significant(same)
+
+
+def _write_unit(root: Path, task: str, arm: str, seed: int, curve) -> None:
+    d = root / task / arm / f"seed{seed}"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text("{}")
+    with open(d / "metrics.jsonl", "w") as f:
+        for e, r in enumerate(curve):
+            f.write(json.dumps({"task": task, "agent": arm, "seed": seed, "epoch": e,
+                                "eval_return_mean": float(r), "epoch_time": 1.0,
+                                "g_spread": 0.5, "refresh_pairs_changed": None}) + "\n")
+    (d / "unit.json").write_text(json.dumps({"task": task, "arm": arm, "seed": seed,
+                                             "commit": "abc1234"}))
+
+
+def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
+    rng = np.random.default_rng(1)
+    for task in study.TASKS:
+        for seed in range(10, 20):  # the confirmation stage's seeds
+            _write_unit(tmp_path, task, "dqn", seed, rng.normal(0, 1, 8))
+            _write_unit(tmp_path, task, "ours", seed, rng.normal(0, 1, 8))
+            _write_unit(tmp_path, task, "ours-l2", seed, rng.normal(5, 1, 8))
+    report = study_report.write(tmp_path, tmp_path / "out")
+    rows = {(r["task"], r["arm"]): r for r in report["table"]}
+    assert rows[("basic", "ours-l2")]["vs_dqn"]["auc"]["n_a"] == 10
+    assert rows[("basic", "ours-l2")]["iqm_auc"] is not None
+    assert stats.significant(rows[("basic", "ours-l2")]["vs_dqn"]["auc"])
+    verdicts = {v["arm"]: v["verdict"] for v in report["verdicts"]}
+    assert verdicts == {"ours-l2": "supported"}
+    text = (tmp_path / "out" / "study.md").read_text()
+    assert "Stage `confirm`" in text and "| `ours-l2` | 10 |" in text
+    assert (tmp_path / "out" / "study_basic.png").stat().st_size > 0
+
+
+def test_bad_study_arguments_exit_2_with_the_fix():
+    for args, needle in ((["run", "--arms", "nosucharm"], "unknown arm"),
+                         (["run", "--stage", "nosuch"], "unknown stage"),
+                         (["run", "--tasks", "nosuchtask"], "unknown task"),
+                         (["nosuchcommand"], "unknown command")):
+        proc = subprocess.run([sys.executable, "-m", "experiments.study", *args],
+                              capture_output=True, text=True)
+        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+def test_every_arm_resolves_to_its_own_choices():
+    cfgs = {a: study.unit_config("defend_center", a, 0) for a in study.ARMS}
+    assert cfgs["ours-l2"].similarity == "l2" and cfgs["ours"].similarity == "dot"
+    assert cfgs["ours-const-g"].subgoal == "constant" and cfgs["ours-const-g"].beta == 0.0
+    assert cfgs["ours-no-guidance"].beta == 0.0 and cfgs["ours-frozen"].tpg_weight == 0.0
+    assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
+    assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
+
+
+@pytest.mark.slow
+def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, expert_file):
+    args = [sys.executable, "-m", "experiments.study", "run", "--preset", "smoke",
+            "--tasks", "basic", "--arms", "ours-l2", "--seeds", "0",
+            "--root", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
+            "--out", str(tmp_path / "out"), "--expert-dir", str(expert_file.parent)]
+    first = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    unit = tmp_path / "results" / "basic" / "ours-l2" / "seed0"
+    lines = [json.loads(x) for x in (unit / "metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in lines] == [0, 1]
+    assert json.loads((unit / "config.json").read_text())["similarity"] == "l2"
+    assert json.loads((unit / "unit.json").read_text())["expert_sha256"]
+    assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
+    second = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0 and "0 to run" in second.stdout
+    assert "1 units" in second.stdout
