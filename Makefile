@@ -48,18 +48,20 @@ test-fast: $(STAMP) $(NATIVE)
 bench: $(STAMP) $(NATIVE)
 	$(RUNPY) -m experiments.bench $(ARGS)
 
-# Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN.
-exp: $(STAMP) $(NATIVE) $(if $(filter dqn,$(AGENT)),,$(EXPERT_FILE))
-	$(RUNPY) -m experiments.exp $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) \
-	  --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) \
-	  --run-dir $(RUN_DIR) $(ARGS)
+# Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN. The
+# configuration is checked first, so a bad value is refused before the expert data (which
+# every agent but dqn reads) is collected.
+EXP_ARGS = $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) --seeds $(SEEDS) \
+	  --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) --run-dir $(RUN_DIR) $(ARGS)
+exp: $(STAMP) $(NATIVE)
+	@$(RUNPY) -m experiments.exp $(EXP_ARGS) --check
+	@$(if $(filter dqn,$(AGENT)),true,test -f $(EXPERT_FILE) || $(RUNPY) -m sgrl.experts \
+	  --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE))
+	$(RUNPY) -m experiments.exp $(EXP_ARGS)
 
 # Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
 expert: $(STAMP) $(NATIVE)
 	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
-
-$(EXPERT_FILE): | $(STAMP) $(NATIVE)
-	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $@
 
 # The paper's comparison (agents x TASK, or TASK=all), resumable; then its tables and plots.
 paper: $(STAMP) $(NATIVE)

@@ -18,7 +18,9 @@ def main(argv: list[str]) -> None:
     names = argv or list(SUITES)
     unknown = [n for n in names if n not in SUITES]
     if unknown:
-        sys.exit(f"unknown benchmark {unknown}; choose from {sorted(SUITES)}")
+        print(f"error: unknown benchmark {', '.join(unknown)}; choose from "
+              f"{', '.join(sorted(SUITES))}", file=sys.stderr)
+        sys.exit(2)
     for name in names:
         print(f"\n=== bench: {name} ===", flush=True)
         importlib.import_module(SUITES[name]).main()

@@ -5,6 +5,8 @@
 The first argument names a preset (paper, cpu, smoke); every Config field can be
 overridden with a flag (`--help` lists them). Bad input exits with status 2 and a
 message that names the problem; nothing is written before the config is checked.
+`--check` only checks the configuration (the Makefile runs it before it collects the
+expert data a run needs, so that a bad value is refused before any work).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import sys
 
 import tyro
 
-from sgrl.config import PRESETS, Config, ConfigError, preset
+from sgrl.config import PRESETS, Config, ConfigError, preset, resolve
 
 DESCRIPTIONS = {
     "paper": "the paper's protocol: 700 epochs of 200 steps",
@@ -36,8 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     from sgrl.train import RunError, Stopped, train
 
     argv = sys.argv[1:] if argv is None else argv
+    check = "--check" in argv
     try:
-        cfg = parse(argv)
+        cfg = parse([a for a in argv if a != "--check"])
+        if check:
+            resolve(cfg)
+            return 0
         train(cfg)
     except (ConfigError, RunError, DatasetError) as e:  # bad input: nothing was done
         print(f"error: {e}", file=sys.stderr)

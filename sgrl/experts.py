@@ -813,7 +813,25 @@ def run(args: Args) -> Path | tuple[float, float]:
         env.close()
 
 
-if __name__ == "__main__":
+def main(argv: list[str] | None = None) -> int:
+    """`make expert`: bad input (an unknown task, profile or expert, a dataset or run that
+    cannot be used) exits with status 2 and one line naming it."""
+    import sys
+
     import tyro
 
-    run(tyro.cli(Args))
+    from sgrl.train import RunError  # (the trained-DQN expert loads a run)
+
+    args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make expert")
+    try:
+        run(args)
+    except (ValueError, RunError) as e:  # (DatasetError is a ValueError)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

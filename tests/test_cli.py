@@ -91,3 +91,23 @@ def test_a_run_from_before_a_config_field_existed_still_resumes(tmp_path):
     assert json.loads(saved.read_text())["envs_per_seed"] == 1  # rewritten in full
     with pytest.raises(RunError, match="envs_per_seed: 1 -> 2"):
         prepare_run_dir(dataclasses.replace(cfg, envs_per_seed=2))
+
+
+@pytest.mark.parametrize("target, var", [
+    ("exp", "TASK=nosuchtask"), ("exp", "AGENT=ppo"), ("exp", "PRESET=nosuch"),
+    ("exp", "PROFILE=gym"), ("exp", "SEEDS=0"), ("exp", "ENVS_PER_SEED=3"),
+    ("exp", "EXPERT=nosuch"), ("expert", "TASK=nosuchtask"), ("paper", "TASK=nosuch"),
+    ("study", "STAGE=nosuch"), ("study", "ARGS=--arms nosuch"), ("bench", "ARGS=nosuch"),
+])
+def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_path):
+    """`make <target> VAR=bad` ends in `error: …` (status 2 from the CLI), no traceback,
+    and the run directory it would use is never created."""
+    import subprocess
+
+    run = tmp_path / "run"
+    proc = subprocess.run(["make", "-s", target, var, f"RUN={run}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "error:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert "Error 2" in proc.stderr  # make reports the CLI's status 2
+    assert not run.exists()
