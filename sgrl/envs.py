@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 import vizdoom as vzd
 
+from sgrl import reaper
 from sgrl.tasks import PAPER_NAMES, TASK_NAMES, Task, get_task, task_fields
 
 __all__ = [
@@ -227,6 +228,7 @@ class DoomEnv(gym.Env):
         """Builds and starts a fresh DoomGame for ``self.task``; also used to restart one."""
         if self.game is not None:
             self.game.close()
+            reaper.forget(self._tmpdir)
         # A private ini per game: ZDoom writes its cvars back into the ini on
         # close and reads them on start, so a shared ./_vizdoom.ini would let one
         # run's settings leak into the next (and litter the working directory).
@@ -243,6 +245,8 @@ class DoomEnv(gym.Env):
         game.set_mode(vzd.Mode.PLAYER)
         game.set_labels_buffer_enabled(self.privileged)
         game.set_objects_info_enabled(self.privileged)
+        # Should this process die without closing it (a SIGKILL), the engine dies too.
+        reaper.watch(self._tmpdir)
         game.init()
         self.game = game
         self._done = True
@@ -392,6 +396,7 @@ class DoomEnv(gym.Env):
         """Stops the engine and removes its temporary files; safe to call twice."""
         if self.game is not None:
             self.game.close()
+            reaper.forget(self._tmpdir)
         if self._tmpdir is not None:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
             self._tmpdir = None

@@ -270,3 +270,58 @@ def test_predict_position_launcher_ignores_a_first_step_attack(make_env):
     assert rocket_after(1)
     rocket = next(o for o in env.privileged_state()["objects"] if o["name"] == "Rocket")
     assert rocket["vx"] ** 2 + rocket["vy"] ** 2 == pytest.approx(20.0**2)
+
+
+def _engines_of(directory_prefix: str = "sgrl-vizdoom-") -> set[int]:
+    import psutil
+
+    pids = set()
+    for p in psutil.process_iter(["cmdline"]):
+        try:
+            if any(directory_prefix in part for part in (p.info["cmdline"] or [])):
+                pids.add(p.pid)
+        except psutil.Error:
+            continue
+    return pids
+
+
+@pytest.mark.slow
+def test_engines_die_with_a_sigkilled_trainer(tmp_path, expert_file):
+    """A real trainer, SIGKILLed alone (as the OOM killer does): its engines go too."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import psutil
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.exp", "smoke", "--agent", "dqn", "--epochs", "50",
+         "--expert", str(expert_file), "--run-dir", str(tmp_path / "run")], cwd=root,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        ours: set[int] = set()
+        while time.monotonic() < deadline and len(ours) < 2:  # a training and an eval engine
+            ours = {p.pid for p in psutil.Process(proc.pid).children(recursive=True)
+                    if p.pid in _engines_of()}
+            time.sleep(0.2)
+        assert len(ours) >= 2, "the trainer's engines never started"
+        dirs = {Path(arg).parent for pid in ours for arg in psutil.Process(pid).cmdline()
+                if "sgrl-vizdoom-" in arg}
+        assert dirs and all(d.is_dir() for d in dirs)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and ours & _engines_of():
+            time.sleep(0.2)
+        assert not ours & _engines_of(), "engines outlived their trainer"
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(d.exists() for d in dirs):
+            time.sleep(0.2)
+        assert not any(d.exists() for d in dirs), "their private directories were left"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

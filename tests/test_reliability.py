@@ -22,8 +22,10 @@ def _poison_rewards_at(monkeypatch, update_number: int) -> None:
     calls = {"n": 0}
     sample = Replay.sample
 
-    def poisoned(self, batch_size):
-        batch = sample(self, batch_size)
+    def poisoned(self, batch_size, rngs=None):
+        batch = sample(self, batch_size, rngs)
+        if rngs is not None:  # a diagnostic draw, not an update's batch
+            return batch
         calls["n"] += 1
         if calls["n"] == update_number:
             batch.rewards[1, 0, 0] = np.nan
