@@ -584,7 +584,7 @@ class ConvBlock(nn.Module):
         elif conv == "onednn":  # the plain layout: oneDNN runs the one-channel layer well
             # bf16 products on the multi-channel layers only. For the one-channel first
             # layer oneDNN's bf16 fpmath mode changes nothing: it runs the fp32 kernel
-            # (bitwise-equal outputs, equal times in an interleaved probe, session 7).
+            # (bitwise-equal outputs, equal times in an interleaved probe).
             bf16 = self.conv_math == "bf16" and c > 1
             y = (dnn_conv_bf16 if bf16 else dnn_conv)(x, kernel)
         elif conv == "patches":

@@ -3,8 +3,8 @@
 XLA's CPU convolutions (Eigen) need the weight gradient's operands transposed
 ([C, H, W, B] and [H, W, B, F]). Per layer and pass on this machine they take from
 about oneDNN's time (the second layer's input gradient) to 3.8 × it (the weight
-gradients), transposes included (``python -m experiments.bench_layers``;
-``results/bench_learner_session6.md``).
+gradients), transposes included (``python -m experiments.bench_layers``; the range
+quoted in commit ``68d8439``).
 ``sgrl/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
 as three FFI handlers, and ``sgrl/_native/pool.cc`` the 3×3/2 max-pool with its bias
@@ -91,8 +91,8 @@ def available() -> bool:
     # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
     # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
     # of short kernels in a row, ran 1.36–1.38 s against 1.66–1.82 s with
-    # OMP_WAIT_POLICY=passive (session 6's setting), the dqn update 64–66 vs 68–77 ms
-    # (alternating fresh processes, session 7). OMP_WAIT_POLICY=active (endless
+    # OMP_WAIT_POLICY=passive (set from f594134 until 195552c), the dqn update 64–66 vs
+    # 68–77 ms (alternating fresh processes). OMP_WAIT_POLICY=active (endless
     # spinning) slowed even an XLA-only update in the same process 1.6–2 ×
     # (docs/method.md). A user's setting is never touched.
     try:
