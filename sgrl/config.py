@@ -66,6 +66,9 @@ class Config:
     """Steps in the bootstrapped return."""
     beta: float = 0.5
     """Weight of the guidance reward in the n-step return."""
+    guidance_scale: str = "fixed"
+    """`fixed` (beta * r^i, the paper) or `reward` (beta * the batch's mean |task reward|
+    per step * r^i: the guidance in the task reward's units, whatever the task)."""
     target_period: int | None = None
     """Updates between target-network syncs (None: 300 for basic, else 1000)."""
     replay_capacity: int | None = None
@@ -180,7 +183,11 @@ def learner_agent(agent: str) -> str:
 
 
 def _check(cfg: Config) -> None:
-    from sgrl.learner import SUBGOALS, TPG_RETURNS  # (imports jax, starts no runtime)
+    from sgrl.learner import (  # (imports jax, starts no runtime)
+        GUIDANCE_SCALES,
+        SUBGOALS,
+        TPG_RETURNS,
+    )
     from sgrl.subgoals import SIMILARITIES
 
     rules = [
@@ -220,6 +227,8 @@ def _check(cfg: Config) -> None:
         (cfg.similarity in SIMILARITIES, "similarity", f"must be one of {SIMILARITIES}"),
         (cfg.subgoal in SUBGOALS, "subgoal", f"must be one of {SUBGOALS}"),
         (cfg.tpg_return in TPG_RETURNS, "tpg_return", f"must be one of {TPG_RETURNS}"),
+        (cfg.guidance_scale in GUIDANCE_SCALES, "guidance_scale",
+         f"must be one of {GUIDANCE_SCALES}"),
         (min(cfg.hidden, cfg.key_dim, cfg.value_dim) >= 1, "hidden/key_dim/value_dim",
          "must be >= 1"),
         (cfg.tpg_weight >= 0, "tpg_weight", "must be >= 0"),

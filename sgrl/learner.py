@@ -37,6 +37,7 @@ from sgrl.subgoals import Memory
 
 AGENTS = ("ours", "dqn", "lfd")
 TPG_RETURNS = ("nstep", "task")
+GUIDANCE_SCALES = ("fixed", "reward")
 SUBGOALS = ("extract", "constant")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm")
@@ -89,6 +90,11 @@ class LearnerConfig:
     """n of the n-step target; the Batch windows have this length."""
     beta: float = 0.5
     """Weight β of the guidance reward inside the n-step sum (hparams["beta"])."""
+    guidance_scale: str = "fixed"
+    """The guidance reward's units (``GUIDANCE_SCALES``): "fixed", β r^i (the paper), or
+    "reward", β · mean|r| · r^i, with mean|r| the batch's mean absolute task reward per
+    step (no gradient): the same β then weighs the guidance against the task reward
+    on a task of −4 per step (basic) and on one of a reward per kill (defend_center)."""
     target_period: int = 1000
     """The target network copies the online one every this many updates."""
     hidden: int = 64
@@ -248,6 +254,16 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
                       key=key, hparams=hparams)
 
 
+def guidance_weight(cfg: LearnerConfig, hp, batch: Batch) -> jax.Array:
+    """The weight of r^i in the n-step sum, f32[], as ``cfg.guidance_scale`` says."""
+    if cfg.guidance_scale == "fixed":
+        return hp["beta"]
+    if cfg.guidance_scale == "reward":
+        return hp["beta"] * sg(jnp.mean(jnp.abs(batch.rewards)))
+    raise ValueError(f"guidance_scale must be one of {GUIDANCE_SCALES}, "
+                     f"got {cfg.guidance_scale!r}")
+
+
 def _targets(cfg, hp, batch, q_tpn, beta):
     fn = jax.vmap(losses.n_step_target, in_axes=(0, 0, 0, 0, 0, None, None))
     return fn(batch.rewards, batch.guidance, batch.terminated, batch.truncated,
@@ -297,7 +313,7 @@ def _ours_forward(params, state: TrainState, batch: Batch, memory: Memory, cfg: 
     # TD → encoder + Q head only: g is a constant for Q.
     q_t = head.apply(params["q"], phi_t, sg(g_t))  # [B, A]
     q_tpn = head.apply(tp["q"], phi_tpn, g_tpn)
-    target = _targets(cfg, hp, batch, q_tpn, hp["beta"])
+    target = _targets(cfg, hp, batch, q_tpn, guidance_weight(cfg, hp, batch))
     ret = _tpg_return(cfg, hp, batch, q_t, q_tpn)  # R_t, from the task reward alone
     d_t = sg((phi_t - phi_tp1) @ params["extractor"]["w_v"])  # realized direction, fixed
     return dict(q_t=q_t, target=target, ret=ret, d_t=d_t, g_t=g_t, aux=aux)
@@ -371,7 +387,8 @@ def make_diagnostics(cfg: LearnerConfig):
         hp, zeros = state.hparams, jnp.zeros((batch.rewards.shape[0], cfg.num_actions))
         task = jnp.abs(_targets(cfg, hp, batch, zeros, 0.0))
         guide = jnp.abs(_targets(cfg, hp, batch._replace(rewards=jnp.zeros_like(batch.rewards)),
-                                 zeros, hp["beta"] if cfg.agent == "ours" else 0.0))
+                                 zeros, guidance_weight(cfg, hp, batch) if cfg.agent == "ours"
+                                 else 0.0))
         out = dict.fromkeys(DIAGNOSTICS, jnp.float32(0.0))
         out["guidance_share"] = jnp.mean(guide) / jnp.maximum(
             jnp.mean(task) + jnp.mean(guide), 1e-12)

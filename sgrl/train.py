@@ -119,11 +119,12 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-# The method's choices that `Config` hands to the learner, by name (test_config checks
-# that every one exists in both with the same default).
-LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "target_period", "top_k", "similarity",
-                  "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight", "tpg_return",
-                  "tpg_baseline", "huber_delta")
+# The method's choices that `Config` hands to the learner, by name (tests/test_cli.py
+# checks that every one exists in both with the same default, and that the learner has
+# no other method field).
+LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "guidance_scale", "target_period", "top_k",
+                  "similarity", "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight",
+                  "tpg_return", "tpg_baseline", "huber_delta")
 
 
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:

@@ -111,3 +111,28 @@ def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_pa
     assert "error:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert "Error 2" in proc.stderr  # make reports the CLI's status 2
     assert not run.exists()
+
+
+def test_every_method_choice_reaches_the_learner_with_one_default():
+    """Each method field the learner reads is a Config field (on the command line and in
+    config.json) with the same default; the learner's other fields are its backend's."""
+    import dataclasses
+
+    from sgrl import learner
+    from sgrl.train import LEARNER_FIELDS, learner_config
+
+    cfg_fields = {f.name: f.default for f in dataclasses.fields(Config)}
+    l_fields = {f.name: f.default for f in dataclasses.fields(learner.LearnerConfig)}
+    backend = {"agent", "num_actions", "eps", "encoder_impl", "act_impl", "refresh_math",
+               "seed_vmap"}
+    assert set(l_fields) - backend == set(LEARNER_FIELDS)
+    for name in LEARNER_FIELDS:
+        if name not in ("lr", "target_period"):  # (None in Config: the task's value)
+            assert cfg_fields[name] == l_fields[name], name
+    over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
+                tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,
+                top_k=3, guidance_scale="reward", beta=0.1)
+    lcfg = learner_config(resolve(dataclasses.replace(preset("smoke"), **over)), 4)
+    assert {k: getattr(lcfg, k) for k in over} == over
+    with pytest.raises(ConfigError, match="--similarity must be one of"):
+        resolve(Config(similarity="cosine"))

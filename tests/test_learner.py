@@ -268,7 +268,8 @@ def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
 
 @pytest.mark.parametrize("over", [
     dict(similarity="l2"), dict(subgoal="constant", beta=0.0), dict(tpg_return="task"),
-    dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None)])
+    dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None),
+    dict(guidance_scale="reward")])
 def test_method_choices_update_and_diagnose(memory, over):
     """Each study arm's learner runs an update and its diagnostics, finite, in their ranges."""
     cfg = dataclasses.replace(CFG, **over)
@@ -302,3 +303,13 @@ def test_l2_similarity_chooses_the_closest_keys():
     scores = np.asarray(keys) @ np.asarray(q)
     np.testing.assert_array_equal(np.asarray(dot), np.argsort(-scores)[:5])
     assert set(np.asarray(near).tolist()) != set(np.asarray(dot).tolist())
+
+
+def test_reward_scaled_guidance_weighs_r_i_in_the_task_rewards_units():
+    batch = make_batch(np.random.default_rng(4))
+    batch = batch._replace(rewards=np.full_like(batch.rewards, -4.0))
+    hp = {"beta": jnp.float32(0.5)}
+    fixed = dataclasses.replace(CFG, guidance_scale="fixed")
+    scaled = dataclasses.replace(CFG, guidance_scale="reward")
+    assert float(learner.guidance_weight(fixed, hp, batch)) == pytest.approx(0.5)
+    assert float(learner.guidance_weight(scaled, hp, batch)) == pytest.approx(2.0)
