@@ -331,7 +331,8 @@ def _max_pool_1d_fwd(x, axis, split, relu):
         # A reduce-window, not max(views): XLA never duplicates a reduce-window into
         # its consumers, while it re-fused the three-slice max of a 52 MB conv output
         # into the weight gradient's transposes, recomputing the pool in their
-        # cache-hostile order (the dqn update: 5.86 → 7.72 updates/s in an interleaved A/B, README).
+        # cache-hostile order (the dqn update: 5.86 → 7.72 updates/s in an interleaved A/B,
+        # docs/performance.md).
         window = tuple(POOL_WINDOW if a == axis else 1 for a in range(x.ndim))
         strides = tuple(POOL_STRIDE if a == axis else 1 for a in range(x.ndim))
         # Starting from 0 instead of −inf computes ReLU(max) in the same pass.

@@ -3,8 +3,8 @@
 Real runs, in subprocesses: XLA's CPU backend shows four devices with
 `--xla_force_host_platform_device_count=4`, and two processes meet over loopback
 as two hosts would. The sharded run is the same run as the one-device run; only
-float rounding differs (different XLA programs, as with the seed vmap; README,
-"Seeds").
+float rounding differs (different XLA programs, as with the seed vmap;
+docs/training.md, "Seeds").
 """
 
 from __future__ import annotations

@@ -140,7 +140,7 @@ def test_seed_zero_of_a_sweep_is_the_single_seed_run(reference, tmp_path, expert
 
     The vmapped update is a different XLA program from the single-seed one, so floats
     agree to rounding, not bit for bit; discrete outcomes (returns, episodes) agree
-    exactly over this run (README, "Seeds").
+    exactly over this run (docs/training.md, "Seeds").
     """
     run = tmp_path / "solo"
     run_exp(smoke(run, expert_file, "--seeds", "1", "--epochs", "3"))
