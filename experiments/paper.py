@@ -37,7 +37,7 @@ class Args:
     seeds: int = 1
     """Seeds per agent (trained together in one process)."""
     envs_per_seed: int = 1
-    """Training environments per seed, stepped in lockstep (README, "Scale-out")."""
+    """Training environments per seed, stepped in lockstep (docs/scale.md)."""
     preset: str = "cpu"
     """Training preset: paper (700 epochs), cpu (40) or smoke."""
     agents: str = ",".join(PAPER_AGENTS)

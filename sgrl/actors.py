@@ -3,7 +3,7 @@
 Acting for all seeds is one call; the host steps the environments in parallel
 threads. Each engine is its own process and ViZDoom releases the GIL while it
 runs a tic, so threads give the parallelism of gymnasium's AsyncVectorEnv
-without a second process per engine (measured: README, "Scale-out"). Each
+without a second process per engine (measured: docs/scale.md). Each
 environment draws its episode seeds from its own `np.random.SeedSequence` — seed
 s, purpose p, stream j: `[s, p]` for j = 0, `[s, p, j]` after — so seed s's first
 stream does not depend on how many seeds or streams run beside it. The episode in

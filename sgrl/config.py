@@ -53,7 +53,7 @@ class Config:
     update_every: int = 1
     """Environment steps per update (1: one update per step, the paper's protocol)."""
     envs_per_seed: int = 1
-    """ViZDoom environments per seed, stepped in parallel (README, "Scale-out"). Each is
+    """ViZDoom environments per seed, stepped in parallel (docs/scale.md). Each is
     a replay stream of replay_capacity / k slots; steps_per_epoch and update_every count
     the steps of all k, so k changes how experience is gathered, not how much."""
     batch_size: int = 64
@@ -91,8 +91,12 @@ class Config:
     top_k: int = 5
     """Sub-goal extractor: nearest expert pairs used."""
     similarity: str = "dot"
-    """How the top-k chooses pairs: `dot` (largest inner product with the key) or `l2`
-    (the closest keys, the paper's KD-tree). docs/method.md says why `dot` is the default."""
+    """How the top-k chooses pairs: `dot` (largest inner product with the key), `l2` (the
+    closest keys, the paper's KD-tree) or `pixels` (beyond the paper: the expert states
+    closest in the frames' principal components). docs/method.md says why `dot` is the
+    default."""
+    pixel_dim: int = 32
+    """Principal components of the expert frames that `--similarity pixels` searches in."""
     subgoal: str = "extract"
     """`extract` (g from the expert memory) or `constant` (g = 1/sqrt(V) everywhere: the
     factorized head without sub-goals, a control for the study)."""
@@ -136,11 +140,11 @@ class Config:
 
 
 def preset(name: str) -> Config:
-    """The named preset (see README, "Presets")."""
+    """The named preset (README, "Presets")."""
     if name == "paper":
         return Config(preset="paper")
     if name == "cpu":
-        # Chosen by measurement on 2 cores (README, "The cpu preset").
+        # Chosen by measurement on 2 cores (docs/experiments.md).
         return Config(preset="cpu", epochs=40, update_every=2, eps_decay=0.9, eval_episodes=5)
     if name == "smoke":
         return Config(preset="smoke", epochs=2, steps_per_epoch=24, batch_size=8,
@@ -225,6 +229,7 @@ def _check(cfg: Config) -> None:
         (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),
         (cfg.top_k >= 1, "top_k", "must be >= 1"),
         (cfg.similarity in SIMILARITIES, "similarity", f"must be one of {SIMILARITIES}"),
+        (cfg.pixel_dim >= 1, "pixel_dim", "must be >= 1"),
         (cfg.subgoal in SUBGOALS, "subgoal", f"must be one of {SUBGOALS}"),
         (cfg.tpg_return in TPG_RETURNS, "tpg_return", f"must be one of {TPG_RETURNS}"),
         (cfg.guidance_scale in GUIDANCE_SCALES, "guidance_scale",

@@ -49,8 +49,8 @@ sg = jax.lax.stop_gradient
 _COMPILER_OPTIONS = {
     # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
     # default YNN kernels for the update (weight gradients) and, since the first layer
-    # runs on the space-to-depth grid (session 5), for the large-batch refresh (3.84 s
-    # vs 6.21 s, results/bench_learner_session5.md); YNN's are best for batch-1 acting.
+    # runs on the space-to-depth grid (commit 1419e6b), for the large-batch refresh (3.84 s
+    # vs 6.21 s, measured at 041f1c5); YNN's are best for batch-1 acting.
     # 512-bit vectors help the update's fused elementwise loops (pools, ReLU masks).
     # No fast-math: masked pairs are −inf.
     "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
@@ -274,8 +274,10 @@ def _metrics(**kw) -> dict:
     return {k: jnp.asarray(kw.get(k, 0.0), jnp.float32) for k in METRICS}
 
 
-def subgoal(cfg: LearnerConfig, extractor_params, phi: jax.Array, memory: Memory):
-    """g(s) f32[V] and the extraction's aux of one state, as ``cfg.subgoal`` says."""
+def subgoal(cfg: LearnerConfig, extractor_params, phi: jax.Array, memory: Memory,
+            obs: jax.Array | None = None):
+    """g(s) f32[V] and the extraction's aux of one state, as ``cfg.subgoal`` says (``obs``,
+    the state's frame u8[h, w, 1], is read by ``similarity="pixels"`` only)."""
     if cfg.subgoal == "constant":
         g = jnp.full((cfg.value_dim,), cfg.value_dim**-0.5, jnp.float32)
         k = cfg.top_k
@@ -284,7 +286,7 @@ def subgoal(cfg: LearnerConfig, extractor_params, phi: jax.Array, memory: Memory
     if cfg.subgoal != "extract":
         raise ValueError(f"subgoal must be one of {SUBGOALS}, got {cfg.subgoal!r}")
     return subgoals.extract(extractor_params, phi, memory, cfg.top_k, cfg.eps,
-                            cfg.similarity)
+                            cfg.similarity, obs)
 
 
 def _tpg_return(cfg: LearnerConfig, hp, batch: Batch, q_t, q_tpn):
@@ -301,15 +303,15 @@ def _tpg_return(cfg: LearnerConfig, hp, batch: Batch, q_t, q_tpn):
 def _ours_forward(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
     """Everything the ours loss and its diagnostics read, for a batch."""
     enc, head, tp, hp = encoder(cfg), _head(cfg), state.target_params, state.hparams
-    extract = jax.vmap(partial(subgoal, cfg), (None, 0, None))
+    extract = jax.vmap(partial(subgoal, cfg), (None, 0, None, 0))
     phi_t = enc.apply(params["encoder"], batch.obs)  # [B, H]
     # TPG direction only. The parameters, not the output, are held constant, so the
     # forward runs undifferentiated (the one-pass pool, no VJP residuals).
     phi_tp1 = enc.apply(sg(params["encoder"]), batch.obs_tp1)
     phi_tpn = sg(enc.apply(tp["encoder"], batch.obs_tpn))  # target network
     # TPG → extractor only: φ(s_t) is a constant for the extractor.
-    g_t, aux = extract(params["extractor"], sg(phi_t), memory)  # [B, V]
-    g_tpn, _ = extract(tp["extractor"], phi_tpn, memory)
+    g_t, aux = extract(params["extractor"], sg(phi_t), memory, batch.obs)  # [B, V]
+    g_tpn, _ = extract(tp["extractor"], phi_tpn, memory, batch.obs_tpn)
     # TD → encoder + Q head only: g is a constant for Q.
     q_t = head.apply(params["q"], phi_t, sg(g_t))  # [B, A]
     q_tpn = head.apply(tp["q"], phi_tpn, g_tpn)
@@ -413,7 +415,8 @@ def make_chosen(cfg: LearnerConfig):
 
     def chosen(params, obs, memory: Memory):
         phi = enc.apply(params["encoder"], obs)
-        return jax.vmap(lambda p: subgoal(cfg, params["extractor"], p, memory)[1]["idx"])(phi)
+        return jax.vmap(lambda p, o: subgoal(cfg, params["extractor"], p, memory, o)[1]["idx"])(
+            phi, obs)
 
     return chosen
 
@@ -457,7 +460,7 @@ def make_act(cfg: LearnerConfig):
         phi = enc.apply(params["encoder"], obs[None])[0]  # [H]
         g = jnp.zeros((cfg.value_dim,), jnp.float32)
         if cfg.agent == "ours":
-            g, _ = subgoal(cfg, params["extractor"], phi, memory)
+            g, _ = subgoal(cfg, params["extractor"], phi, memory, obs)
             q = head.apply(params["q"], phi[None], g[None])[0]
         else:
             q = head.apply(params["q" if cfg.agent == "dqn" else "policy"], phi[None])[0]

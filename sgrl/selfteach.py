@@ -84,10 +84,10 @@ def q_values(lcfg: L.LearnerConfig, params, memory: subgoals.Memory | None,
     """Q(s, ·, g(s)) of one seed (ours) or Q(s, ·) (dqn): f32[B, A] for obs u8[B, h, w, 1]."""
     phi = L.encoder(lcfg, lcfg.act_impl).apply(params["encoder"], obs)  # [B, H]
     if lcfg.agent == "ours":
-        extract = jax.vmap(lambda p: subgoals.extract(params["extractor"], p, memory,
-                                                      lcfg.top_k, lcfg.eps)[0])
+        # g as the agent computes it (its similarity, its subgoal choice): L.subgoal.
+        extract = jax.vmap(lambda p, o: L.subgoal(lcfg, params["extractor"], p, memory, o)[0])
         return FactorizedQ(lcfg.num_actions, lcfg.value_dim).apply(params["q"], phi,
-                                                                    extract(phi))
+                                                                    extract(phi, obs))
     if lcfg.agent == "dqn":
         return DQNHead(lcfg.num_actions).apply(params["q"], phi)
     raise ValueError(f"self-teaching needs a Q function (ours or dqn), not {lcfg.agent!r}")

@@ -33,8 +33,9 @@ from sgrl.networks import Encoder
 
 EPS = 1e-6
 """Norms below this count as zero: g = 0 and cosines = 0 (never NaN)."""
-SIMILARITIES = ("dot", "l2")
-"""How the top-k chooses pairs: the largest ⟨q, k_i⟩, or the smallest ‖q − k_i‖."""
+SIMILARITIES = ("dot", "l2", "pixels")
+"""How the top-k chooses pairs: the largest ⟨q, k_i⟩, the smallest ‖q − k_i‖, or (beyond
+the paper) the expert states closest to s in the frames' own principal components."""
 
 
 @flax.struct.dataclass
@@ -46,15 +47,38 @@ class Memory:
       pairs: i32[N, 2], (ŝ_i, ŝ'_i) as indices into ``frames``.
       mask: bool[N] (``[S, N]`` for S seeds), which pairs may be selected.
       cache: f32[F, H] (``[S, F, H]``), φ of every frame at the last refresh.
+      pixel_mean, pixel_basis: f32[D], f32[D, P] with D = h·w·c: the mean and the top P
+        principal components of the expert frames (scaled to [0, 1]), fixed when the
+        memory is built; P = 0 unless ``make_memory(pixel_dim=P)``.
+      pixel_keys: f32[N, P], each pair's ŝ_i in those components (``similarity="pixels"``).
     """
 
     frames: jax.Array
     pairs: jax.Array
     mask: jax.Array
     cache: jax.Array
+    pixel_mean: jax.Array
+    pixel_basis: jax.Array
+    pixel_keys: jax.Array
 
 
-def make_memory(frames, pairs, mask=None, hidden: int = 64) -> Memory:
+def pixel_components(frames: np.ndarray, dim: int, sample: int = 2048):
+    """The mean f32[D] and top ``dim`` principal directions f32[D, dim] of frames/255.
+
+    Computed by an SVD of at most ``sample`` frames taken at even strides (deterministic:
+    a function of the frames alone).
+    """
+    x = np.asarray(frames, np.float32).reshape(len(frames), -1) / 255.0
+    sub = x[np.linspace(0, len(x) - 1, min(sample, len(x))).astype(int)]
+    mean = sub.mean(0)
+    _, _, vt = np.linalg.svd(sub - mean, full_matrices=False)
+    basis = vt[:dim].T
+    if basis.shape[1] < dim:  # fewer frames than components: pad with zero directions
+        basis = np.pad(basis, [(0, 0), (0, dim - basis.shape[1])])
+    return mean, basis.astype(np.float32)
+
+
+def make_memory(frames, pairs, mask=None, hidden: int = 64, pixel_dim: int = 0) -> Memory:
     """Builds a single-seed memory with an all-zero cache (call ``refresh`` next).
 
     Args:
@@ -62,6 +86,8 @@ def make_memory(frames, pairs, mask=None, hidden: int = 64) -> Memory:
       pairs: int[N, 2] indices into ``frames``.
       mask: optional bool[N]; all pairs are valid by default.
       hidden: H, the encoder width.
+      pixel_dim: P, the principal components of the frames that ``similarity="pixels"``
+        searches in (0: none).
 
     Returns:
       A ``Memory`` whose cache is f32[F, H] zeros.
@@ -78,13 +104,22 @@ def make_memory(frames, pairs, mask=None, hidden: int = 64) -> Memory:
     if mask.shape != (len(pairs),):
         raise ValueError(f"mask must be bool[{len(pairs)}], got {mask.shape}")
     cache = jnp.zeros((len(frames), hidden), jnp.float32)
-    return Memory(jnp.asarray(frames), jnp.asarray(pairs), jnp.asarray(mask), cache)
+    D = int(np.prod(frames.shape[1:]))
+    if pixel_dim > 0:
+        mean, basis = pixel_components(frames, pixel_dim)
+        keys = (frames[pairs[:, 0]].reshape(len(pairs), -1) / np.float32(255.0) - mean) @ basis
+    else:
+        mean, basis = np.zeros(D, np.float32), np.zeros((D, 0), np.float32)
+        keys = np.zeros((len(pairs), 0), np.float32)
+    return Memory(jnp.asarray(frames), jnp.asarray(pairs), jnp.asarray(mask), cache,
+                  jnp.asarray(mean), jnp.asarray(basis), jnp.asarray(keys, jnp.float32))
 
 
 def seed_axes(memory: Memory) -> Memory:
     """The ``jax.vmap`` in_axes prefix of a memory whose cache and mask carry ``[S]``."""
     del memory
-    return Memory(frames=None, pairs=None, mask=0, cache=0)
+    return Memory(frames=None, pairs=None, mask=0, cache=0, pixel_mean=None,
+                  pixel_basis=None, pixel_keys=None)
 
 
 def broadcast_seeds(memory: Memory, num_seeds: int) -> Memory:
@@ -168,7 +203,7 @@ def top_k_pairs(keys: jax.Array, query: jax.Array, mask: jax.Array, k: int) -> j
 
     With sgrl's native kernels built, ``onednn.dot_top_k`` computes the scores as it
     selects (64 queries over N = 10,000: 0.35 ms, against 1.32 for XLA's matmul and
-    TopK; ``make bench ARGS=learner``'s top-k rows, results/bench_learner_session9.md);
+    TopK; ``make bench ARGS=learner``'s top-k rows, results/bench.md);
     else ``top_k_masked`` on XLA's matmul. The two agree except between scores within
     rounding of each other (the sums run in another order). Unlike the convolutions,
     the choice does not follow ``LearnerConfig.encoder_impl``: the native top-k is
@@ -197,8 +232,15 @@ def search_keys(keys: jax.Array, query: jax.Array, similarity: str = "dot"):
     raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
 
 
+def pixel_query(memory: Memory, obs: jax.Array) -> jax.Array:
+    """A frame u8[h, w, c] in the memory's principal components: f32[P]."""
+    x = obs.reshape(-1).astype(jnp.float32) / 255.0
+    return (x - memory.pixel_mean) @ memory.pixel_basis
+
+
 def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
-            eps: float = EPS, similarity: str = "dot") -> tuple[jax.Array, dict]:
+            eps: float = EPS, similarity: str = "dot",
+            obs: jax.Array | None = None) -> tuple[jax.Array, dict]:
     """The sub-goal g(s) of one state (vmap over states with ``in_axes=(None, 0, None)``).
 
     Args:
@@ -207,7 +249,11 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
       memory: a single-seed ``Memory`` with N ≥ k pairs.
       k: how many pairs to attend to (static).
       eps: ‖ĝ‖ below this gives g = 0.
-      similarity: how the top-k chooses the pairs, "dot" or "l2" (``SIMILARITIES``).
+      similarity: how the top-k chooses the pairs (``SIMILARITIES``): "dot" or "l2" on
+        the learned keys, or "pixels", the closest ŝ_i to ``obs`` in the expert frames'
+        principal components (fixed: the choice does not move as φ learns or the cache
+        is refreshed; the chosen pairs are still weighted by ⟨W^k φ(s), k_i⟩).
+      obs: u8[h, w, c], the state's frame; needed by "pixels" only.
 
     Returns:
       g f32[V] (unit norm or zero) and aux: "idx" i32[k] chosen pairs, "weights"
@@ -218,8 +264,15 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     # recomputed from their own keys. Same values, and the gradient of a top-k is
     # the selection, so it is the same gradient too, but it flows through k keys,
     # not a dense [N] cotangent and two N-sized matmuls (ours' update 81 → 74 ms).
-    idx = top_k_pairs(*search_keys(keys(extractor_params, memory), query, similarity),
-                      memory.mask, k)
+    if similarity == "pixels":
+        if obs is None or memory.pixel_keys.shape[-1] == 0:
+            raise ValueError('similarity="pixels" needs the state\'s frame (obs) and a memory '
+                             "built with make_memory(pixel_dim=P > 0)")
+        idx = top_k_pairs(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
+                          memory.mask, k)
+    else:
+        idx = top_k_pairs(*search_keys(keys(extractor_params, memory), query, similarity),
+                          memory.mask, k)
     valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
     top = jnp.where(valid, keys(extractor_params, memory, idx) @ query, -jnp.inf)
     # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so

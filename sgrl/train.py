@@ -38,7 +38,7 @@ from sgrl.replay import Replay
 TRAIN_STREAM, EVAL_STREAM, DROP_STREAM, DIAG_STREAM = 1, 2, 4, 5  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
-# The device count changes float rounding only (README, "Scale-out").
+# The device count changes float rounding only (docs/scale.md).
 RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints", "devices")
 # Where an epoch's wall time goes; `host_time` in metrics.jsonl is the rest (replay
 # sampling and writes, guidance bookkeeping, logging, Python).
@@ -151,7 +151,9 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     if cfg.top_k > len(states.pairs):
         raise ConfigError(f"--top-k {cfg.top_k} exceeds the {len(states.pairs)} pairs of "
                           f"{cfg.expert}; lower it or collect more expert data")
-    memory = subgoals.make_memory(states.frames, states.pairs, hidden=cfg.hidden)
+    pixel_dim = cfg.pixel_dim if cfg.similarity == "pixels" else 0
+    memory = subgoals.make_memory(states.frames, states.pairs, hidden=cfg.hidden,
+                                  pixel_dim=pixel_dim)
     memory = subgoals.broadcast_seeds(memory, S)
     if cfg.memory_keep < 1:
         # Each seed drops its own pairs, once, before learning starts (ours-half-data).

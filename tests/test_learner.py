@@ -35,7 +35,7 @@ def make_batch(rng, batch=B, n=N_STEP, lead=()) -> Batch:
 def _memory():
     rng = np.random.default_rng(0)
     mem = subgoals.make_memory(rng.integers(0, 256, (41, *SHAPE), dtype=np.uint8),
-                               np.stack([np.arange(40), np.arange(1, 41)], 1))
+                               np.stack([np.arange(40), np.arange(1, 41)], 1), pixel_dim=6)
     params = init(jax.random.key(100), CFG, SHAPE).params
     return jax.jit(learner.make_refresh(CFG))(params, mem)
 
@@ -152,7 +152,7 @@ def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
 
     On XLA's convolutions and pools: the cost analysis cannot see into FFI calls, so
     with the native kernels it would count little but the per-seed slices (1.34×
-    here in session 7, of a much smaller total). The seed loop is the same for every
+    measured at commit b5b7d52, of a much smaller total). The seed loop is the same for every
     encoder."""
     cfg = dataclasses.replace(CFG, encoder_impl="seed")
     update, batch = learner.make_update(cfg), make_batch(np.random.default_rng(7))
@@ -269,7 +269,7 @@ def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
 @pytest.mark.parametrize("over", [
     dict(similarity="l2"), dict(subgoal="constant", beta=0.0), dict(tpg_return="task"),
     dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None),
-    dict(guidance_scale="reward")])
+    dict(guidance_scale="reward"), dict(similarity="pixels")])
 def test_method_choices_update_and_diagnose(memory, over):
     """Each study arm's learner runs an update and its diagnostics, finite, in their ranges."""
     cfg = dataclasses.replace(CFG, **over)
@@ -313,3 +313,23 @@ def test_reward_scaled_guidance_weighs_r_i_in_the_task_rewards_units():
     scaled = dataclasses.replace(CFG, guidance_scale="reward")
     assert float(learner.guidance_weight(fixed, hp, batch)) == pytest.approx(0.5)
     assert float(learner.guidance_weight(scaled, hp, batch)) == pytest.approx(2.0)
+
+
+def test_pixel_similarity_chooses_the_expert_states_nearest_the_frame(memory):
+    """similarity="pixels": the k pairs whose ŝ_i is closest to the state's own frame in
+    the expert frames' principal components; a frame of the memory picks its own pair."""
+    frames = np.asarray(memory.frames)
+    for i in (0, 7, 23):
+        obs = frames[i]  # ŝ_i of pair i
+        g, aux = subgoals.extract(init(jax.random.key(5), CFG, SHAPE).params["extractor"],
+                                  jnp.ones((CFG.hidden,)), memory, 5, similarity="pixels",
+                                  obs=jnp.asarray(obs))
+        q = subgoals.pixel_query(memory, jnp.asarray(obs))
+        dist = np.linalg.norm(np.asarray(memory.pixel_keys) - np.asarray(q), axis=1)
+        assert int(aux["idx"][0]) == i
+        np.testing.assert_array_equal(np.sort(np.asarray(aux["idx"])),
+                                      np.sort(np.argsort(dist)[:5]))
+    with pytest.raises(ValueError, match="pixel_dim"):
+        subgoals.extract(init(jax.random.key(5), CFG, SHAPE).params["extractor"],
+                         jnp.ones((CFG.hidden,)), subgoals.make_memory(frames, [[0, 1]] * 5),
+                         5, similarity="pixels", obs=jnp.asarray(frames[0]))
