@@ -40,7 +40,7 @@ def welch_interval(a, b, confidence: float = 0.95) -> tuple[float, float, float]
 def permutation_p(a, b, reps: int = 100_000, seed: int = 0) -> tuple[float, str]:
     """Two-sided permutation p-value of mean(a) − mean(b), and "exact" or "monte carlo"."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) < 1 or len(b) < 1:
+    if len(a) < 2 or len(b) < 2:  # (scipy's test needs two per group; so does any test)
         return math.nan, "none"
     exact = math.comb(len(a) + len(b), len(a)) <= EXACT_LIMIT
     res = stats.permutation_test(
@@ -74,5 +74,6 @@ def difference(a, b, seed: int = 0) -> dict:
 
 
 def significant(d: dict, alpha: float = 0.05) -> bool:
-    """Both Welch's test and the permutation test reject equal means at ``alpha``."""
-    return bool(d["welch_p"] < alpha and d["perm_p"] < alpha)
+    """Both Welch's test and the permutation test reject equal means at ``alpha`` (False
+    where either could not be computed)."""
+    return bool(d["welch_p"] < alpha and d["perm_p"] < alpha)  # (NaN < alpha is False)

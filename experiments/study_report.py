@@ -117,11 +117,17 @@ def build(results: Path) -> dict[str, Any]:
     return {"units": units, "table": table, "verdicts": verdicts}
 
 
+def _num(x: float, fmt: str) -> str:
+    return "—" if x is None or not np.isfinite(x) else format(x, fmt)
+
+
 def _fmt_diff(d: dict) -> str:
     lo, hi = d["welch_ci95"]
     b_lo, b_hi = d["bootstrap_ci95"]
-    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {d['welch_p']:.3f} | "
-            f"{d['perm_p']:.3f} | [{b_lo:+.1f}, {b_hi:+.1f}]")
+    if not np.isfinite(lo):  # fewer than 2 seeds in a group: a difference, no test
+        return f"{d['diff']:+.1f} (n < 2: no test) | — | — | —"
+    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {_num(d['welch_p'], '.3f')} | "
+            f"{_num(d['perm_p'], '.3f')} | [{b_lo:+.1f}, {b_hi:+.1f}]")
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -172,8 +178,9 @@ def markdown(report: dict[str, Any]) -> str:
                      "Welch p, perm. p |", "|---|---|---|---|"]
             for v in vs:
                 per = "; ".join(
-                    f"{t} {d['diff']:+.1f} [{d['welch_ci95'][0]:+.1f}, {d['welch_ci95'][1]:+.1f}]"
-                    f", {d['welch_p']:.3f}, {d['perm_p']:.3f} (n {d['n_a']}/{d['n_b']})"
+                    f"{t} {d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
+                    f"{_num(d['welch_ci95'][1], '+.1f')}], {_num(d['welch_p'], '.3f')}, "
+                    f"{_num(d['perm_p'], '.3f')} (n {d['n_a']}/{d['n_b']})"
                     for t, d in v["auc"].items())
                 out.append(f"| {v['hypothesis']} | `{v['arm']}` − `{v['against']}` | "
                            f"**{v['verdict']}** | {per} |")
