@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from sgrl import seeding
+
 EnvFn = Callable[[], Any]
 MAX_RESTARTS = 3  # consecutive engine failures of one call before the run gives up
 log = logging.getLogger(__name__)
@@ -94,7 +96,7 @@ class EnvGroup:
         self.env_fn = env_fn
         self.streams = streams
         self.watchdog = Watchdog(engine_timeout) if engine_timeout else None
-        self.seed_seqs = [np.random.SeedSequence([int(s), purpose] + ([j] if j else []))
+        self.seed_seqs = [seeding.sequence(s, purpose, *([j] if j else []))
                           for s in seeds for j in range(streams)]
         R = len(self.seed_seqs)
         workers = R if workers is None else workers

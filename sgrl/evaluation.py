@@ -29,12 +29,9 @@ import jax
 import numpy as np
 
 from sgrl import learner as L
-from sgrl import subgoals
+from sgrl import seeding, subgoals
 from sgrl.actors import EnvGroup
 
-TEST_STREAM = 8  # SeedSequence purpose of test episodes (train.py uses 1, 2 and 4)
-DROPOUT_STREAM = 16  # purpose of the test-time memory dropout permutation
-ACT_TAG = 0x7E57  # folded into key(seed): the test acting keys
 EVAL_EPSILON = 0.05
 BEST_FILE = "eval_best.json"
 
@@ -45,7 +42,7 @@ def episode_seeds(seed: int, episodes: int) -> np.ndarray:
 
     A prefix-stable stream: the first E seeds are the same whatever `episodes` is.
     """
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), TEST_STREAM]))
+    rng = seeding.rng(seed, seeding.TEST_EPISODES)
     return rng.integers(2**31 - 1, size=episodes)
 
 
@@ -53,7 +50,7 @@ def dropout_mask(mask: np.ndarray, seeds: list[int], keep: float) -> np.ndarray:
     """Keeps exactly round(keep × valid) of each seed's valid pairs, chosen per seed.
 
     Each seed draws one permutation of its valid pairs (from `SeedSequence([seed,
-    DROPOUT_STREAM])`) and keeps a prefix of it, so for one seed the kept sets are
+    seeding.TEST_DROPOUT])`) and keeps a prefix of it, so for one seed the kept sets are
     nested (10% ⊂ 50% ⊂ 100%) and at least one pair stays.
 
     Args:
@@ -70,7 +67,7 @@ def dropout_mask(mask: np.ndarray, seeds: list[int], keep: float) -> np.ndarray:
     out = np.zeros_like(mask)
     for i, seed in enumerate(seeds):
         valid = np.flatnonzero(mask[i])
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), DROPOUT_STREAM]))
+        rng = seeding.rng(seed, seeding.TEST_DROPOUT)
         kept = rng.permutation(valid)[:max(1, round(keep * len(valid)))]
         out[i, kept] = True
     return out
@@ -83,7 +80,7 @@ def make_act_all(lcfg: L.LearnerConfig, memory_free: bool = False) -> Callable:
       `act_all(params, memory, obs u8[S,h,w,1], seeds i32[S], counter i32[],
       epsilon f32[]) -> (actions i32[S], aux)`; with `memory_free` the memory
       argument is ignored (pass None) and `lcfg.agent` must not need one. The
-      acting key of seed s at step t is fold_in(fold_in(key(s), ACT_TAG), t), made
+      acting key of seed s at step t is fold_in(fold_in(key(s), seeding.TEST_ACT_TAG), t), made
       inside jit, so no key is passed in twice.
     """
     act = L.make_act(lcfg)
@@ -91,7 +88,7 @@ def make_act_all(lcfg: L.LearnerConfig, memory_free: bool = False) -> Callable:
 
     def act_all(params, memory, obs, seeds, counter, epsilon):
         keys = jax.vmap(lambda s: jax.random.fold_in(
-            jax.random.fold_in(jax.random.key(s), ACT_TAG), counter))(seeds)
+            jax.random.fold_in(jax.random.key(s), seeding.TEST_ACT_TAG), counter))(seeds)
         return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys, epsilon)
 
     return act_all
@@ -140,7 +137,7 @@ class Evaluator:
         self.memory_free = memory_free
         act_fn = act_fn or make_act_all(lcfg, memory_free)
         self.act = jax.jit(act_fn, compiler_options=L.compiler_options("act"))
-        self.envs = EnvGroup(env_fn, self.seeds, TEST_STREAM)
+        self.envs = EnvGroup(env_fn, self.seeds, seeding.TEST_EPISODES)
         self.seed_array = np.asarray(self.seeds, np.int32)
 
     def run(self, params, memory: subgoals.Memory | None, episodes: int,

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from sgrl import seeding
 from sgrl.learner import Batch
 
 _TRANSITION_FIELDS = ("action", "reward", "guidance", "terminated", "truncated")
@@ -68,7 +69,7 @@ class Replay:
         self.valid = np.zeros((R, C), bool)
         self.head = np.zeros(R, np.int64)  # slot of each row's newest frame
         self.started = np.zeros(R, bool)
-        self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), 0x5E1A7]))
+        self.rngs = [seeding.rng(s, seeding.REPLAY)
                      for s in seeds]
         self._rows = np.arange(R)
 

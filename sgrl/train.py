@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import allocator, parallel, subgoals
+from sgrl import allocator, parallel, seeding, subgoals
 from sgrl import learner as L
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
@@ -35,7 +35,6 @@ from sgrl.config import Config, ConfigError, learner_agent, resolve
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
 
-TRAIN_STREAM, EVAL_STREAM, DROP_STREAM, DIAG_STREAM = 1, 2, 4, 5  # host SeedSequence purposes
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
 # The device count changes float rounding only (docs/scale.md).
@@ -157,7 +156,7 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     memory = subgoals.broadcast_seeds(memory, S)
     if cfg.memory_keep < 1:
         # Each seed drops its own pairs, once, before learning starts (ours-half-data).
-        keep = np.stack([np.random.default_rng(np.random.SeedSequence([s, DROP_STREAM]))
+        keep = np.stack([seeding.rng(s, seeding.DROP_PAIRS)
                          .random(len(states.pairs)) < cfg.memory_keep for s in seeds])
         memory = memory.replace(mask=memory.mask & keep)
     actions = experts.load_actions(cfg.expert) if cfg.agent == "lfd" else None
@@ -279,10 +278,10 @@ class Run:
         overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
         env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
         self.k = k = cfg.envs_per_seed
-        self.train_envs = EnvGroup(env_fn, self.seeds, TRAIN_STREAM, cfg.engine_timeout, k)
+        self.train_envs = EnvGroup(env_fn, self.seeds, seeding.TRAIN_ENVS, cfg.engine_timeout, k)
         # Evaluation plays on one environment per seed whatever k is: its episodes and
         # keys, and so the curves, do not depend on how training gathered experience.
-        self.eval_envs = EnvGroup(env_fn, self.seeds, EVAL_STREAM, cfg.engine_timeout)
+        self.eval_envs = EnvGroup(env_fn, self.seeds, seeding.EVAL_ENVS, cfg.engine_timeout)
         # The same evaluation episodes at every epoch: curves measure the agent, not the draw.
         self.eval_seeds = [[int(r.integers(2**31 - 1)) for _ in range(cfg.eval_episodes)]
                            for r in self.eval_envs.rngs]
@@ -299,7 +298,7 @@ class Run:
         if self.expert_actions is not None:
             self.expert_frames = np.asarray(memory.frames)
             self.expert_pairs = np.asarray(memory.pairs)
-            self.expert_rngs = [np.random.default_rng(np.random.SeedSequence([s, 0xE4]))
+            self.expert_rngs = [seeding.rng(s, seeding.EXPERT_BATCH)
                                 for s in self.seeds]
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
         self.t = 0  # environment steps per seed (of all its k environments)
@@ -418,8 +417,7 @@ class Run:
     def diagnostic_batch(self, tag: int = 0) -> L.Batch:
         """A replay batch drawn with its own generators (a function of the seed, the step
         and `tag`), so diagnostics never change the training batches."""
-        rngs = [np.random.default_rng(np.random.SeedSequence([s, DIAG_STREAM, self.t, tag]))
-                for s in self.seeds]
+        rngs = [seeding.rng(s, seeding.DIAGNOSTICS, self.t, tag) for s in self.seeds]
         return self.replay.sample(self.cfg.batch_size, rngs)
 
     def diagnostics(self) -> dict[str, np.ndarray]:
