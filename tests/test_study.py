@@ -113,3 +113,11 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "0 to run" in second.stdout
     assert "1 units" in second.stdout
+    # The probe of the trained unit: φ's geometry and the distinct pairs per similarity.
+    from experiments import memory_probe
+
+    out = memory_probe.probe(memory_probe.Args(str(tmp_path / "runs" / "basic" / "ours-l2" /
+                                                   "seed0"), states=16))
+    for sim in ("dot", "l2", "pixels"):
+        assert 1 <= out[f"distinct_pairs_{sim}"] <= 16 * out["top_k"]
+    assert out["agent_phi_spread_norm"][1] > 0 and out["mean_distance"] >= 0
