@@ -153,8 +153,14 @@ def preset(name: str) -> Config:
     raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
-def resolve(cfg: Config) -> Config:
-    """Fills the task defaults and checks every field; raises ConfigError naming the fix."""
+def resolve(cfg: Config, backend: str | None = None) -> Config:
+    """Fills the task defaults and checks every field; raises ConfigError naming the fix.
+
+    Pure: it starts no JAX runtime. The one default that depends on the machine,
+    `memory_refresh`, is filled only when the caller names the `backend` ("cpu", "gpu",
+    …; `sgrl.train.train` does, after it has started the runtime); otherwise it stays
+    None, which means the same.
+    """
     from sgrl.tasks import get_task  # pure data; imported here to keep config light
 
     try:
@@ -166,10 +172,8 @@ def resolve(cfg: Config) -> Config:
     defaults = TASK_DEFAULTS[task.name]
     filled = {k: (defaults[k] if getattr(cfg, k) is None else getattr(cfg, k))
               for k in defaults}
-    if cfg.memory_refresh is None:
-        from sgrl import parallel  # (starts JAX's runtime: after jax.distributed, if any)
-
-        filled["memory_refresh"] = 1 if parallel.backend() == "gpu" else 0
+    if cfg.memory_refresh is None and backend is not None:
+        filled["memory_refresh"] = 1 if backend == "gpu" else 0
     if cfg.agent == "ours-no-guidance":
         filled["beta"] = 0.0
     if cfg.agent == "ours-half-data":
@@ -224,7 +228,7 @@ def _check(cfg: Config) -> None:
              and cfg.replay_capacity // cfg.envs_per_seed > cfg.n_step + 1),
          "replay_capacity", f"must be a multiple of --envs-per-seed {cfg.envs_per_seed} "
          f"with more than n_step + 1 = {cfg.n_step + 1} slots per environment"),
-        (cfg.memory_refresh is not None and cfg.memory_refresh >= 0, "memory_refresh",
+        (cfg.memory_refresh is None or cfg.memory_refresh >= 0, "memory_refresh",
          "must be >= 0 (0: once per epoch)"),
         (0 < cfg.memory_keep <= 1, "memory_keep", "must lie in (0, 1]"),
         (cfg.top_k >= 1, "top_k", "must be >= 1"),

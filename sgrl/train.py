@@ -685,7 +685,7 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     parallel.initialize()  # (before any JAX computation, when the environment asks for it)
-    cfg = resolve(cfg)
+    cfg = resolve(cfg, backend=parallel.backend())
     run = Run(cfg)
     primary = run.mesh.primary
     try:

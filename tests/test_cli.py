@@ -136,3 +136,21 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     assert {k: getattr(lcfg, k) for k in over} == over
     with pytest.raises(ConfigError, match="--similarity must be one of"):
         resolve(Config(similarity="cosine"))
+
+
+def test_resolve_starts_no_jax_runtime():
+    """config.resolve is pure: a fresh interpreter resolves and checks a config without
+    initializing any JAX backend (the trainer names its backend itself)."""
+    import subprocess
+    import sys
+
+    code = ("import jax._src.xla_bridge as xb\n"
+            "from sgrl.config import Config, resolve\n"
+            "cfg = resolve(Config(task='corridor'))\n"
+            "assert cfg.memory_refresh is None and cfg.lr == 5e-4\n"
+            "assert resolve(Config(), backend='gpu').memory_refresh == 1\n"
+            "assert resolve(Config(), backend='cpu').memory_refresh == 0\n"
+            "assert not xb._backends, xb._backends\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
