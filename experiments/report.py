@@ -34,7 +34,7 @@ import numpy as np
 
 from sgrl.tasks import TASK_NAMES
 
-AGENT_ORDER = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data")
+AGENT_ORDER = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data", "beyond-pixels")
 # DESIGN.md, "Paper Table 1 (game score, best model)".
 PAPER_TABLE1 = {
     "dqn": dict(basic=82.5, corridor=2071, defend_center=11.82, health=1628,

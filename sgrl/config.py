@@ -13,7 +13,19 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-AGENTS = ("ours", "dqn", "lfd", "ours-no-guidance", "ours-half-data")
+# Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
+# A new variant of a learner is one entry here.
+AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
+    "ours": ("ours", {}),
+    "dqn": ("dqn", {}),
+    "lfd": ("lfd", {}),
+    "ours-no-guidance": ("ours", {"beta": 0.0}),
+    "ours-half-data": ("ours", {"memory_keep": 0.5}),
+    # Beyond the paper: the top-k over the expert frames' principal components
+    # (docs/method.md, "Method choices, and what the study found").
+    "beyond-pixels": ("ours", {"similarity": "pixels"}),
+}
+AGENTS = tuple(AGENT_TABLE)
 PRESETS = ("paper", "cpu", "smoke")
 
 # The paper's per-task learning rates and the choices DESIGN.md fills in where it is silent.
@@ -41,7 +53,8 @@ class Config:
     profile: str = "paper"
     """Environment settings: `paper` (gym-doom 2017) or `vizdoom` (stock scenario files)."""
     agent: str = "ours"
-    """ours, dqn, lfd, ours-no-guidance (beta = 0) or ours-half-data (50% of pairs dropped)."""
+    """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped)
+    or beyond-pixels (beyond the paper: similarity = pixels)."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
@@ -174,10 +187,7 @@ def resolve(cfg: Config, backend: str | None = None) -> Config:
               for k in defaults}
     if cfg.memory_refresh is None and backend is not None:
         filled["memory_refresh"] = 1 if backend == "gpu" else 0
-    if cfg.agent == "ours-no-guidance":
-        filled["beta"] = 0.0
-    if cfg.agent == "ours-half-data":
-        filled["memory_keep"] = 0.5
+    filled.update(AGENT_TABLE[cfg.agent][1])
     run_dir = cfg.run_dir or f"runs/{task.name}-{cfg.agent}-{cfg.preset}"
     expert = cfg.expert or f"data/experts/{task.name}-{cfg.profile}-scripted.npz"
     out = dataclasses.replace(cfg, task=task.name, run_dir=run_dir, expert=expert, **filled)
@@ -186,8 +196,9 @@ def resolve(cfg: Config, backend: str | None = None) -> Config:
 
 
 def learner_agent(agent: str) -> str:
-    """The learner behind an agent name: the variants of `ours` share its update."""
-    return "ours" if agent.startswith("ours") else agent
+    """The learner behind an agent name (`AGENT_TABLE`): variants share their learner's
+    update."""
+    return AGENT_TABLE[agent][0]
 
 
 def _check(cfg: Config) -> None:

@@ -154,3 +154,16 @@ def test_resolve_starts_no_jax_runtime():
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_an_agent_is_one_entry_of_the_agent_table():
+    """Each agent's learner and fixed fields come from config.AGENT_TABLE alone."""
+    from sgrl.config import AGENT_TABLE, AGENTS, learner_agent
+
+    assert AGENTS == tuple(AGENT_TABLE)
+    for agent, (learner_name, fixed) in AGENT_TABLE.items():
+        cfg = resolve(Config(agent=agent, beta=0.3))
+        assert learner_agent(agent) == learner_name
+        assert all(getattr(cfg, k) == v for k, v in fixed.items()), agent
+    assert resolve(Config(agent="beyond-pixels")).similarity == "pixels"
+    assert resolve(Config(agent="ours", beta=0.3)).beta == 0.3
