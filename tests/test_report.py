@@ -133,16 +133,19 @@ def test_compare_learning_speed_over_common_epochs(tmp_path):
                 for epoch, v in enumerate(values):
                     f.write(json.dumps({"seed": seed, "epoch": epoch,
                                         "eval_return_mean": v}) + "\n")
-    args = compare.Args(runs=str(tmp_path), task="basic", out=str(tmp_path / "out"),
-                        reps=500)
+    args = compare.Args(runs=str(tmp_path), task="basic", out=str(tmp_path / "out"))
     r = compare.compare(args)
     assert r["epochs"] == 4
     assert r["per_seed"]["ours"]["auc"] == [np.mean([-300, -100, 50, 70]),
                                            np.mean([-320, -50, 60, 80])]
     assert r["per_seed"]["ours"]["epochs_to_threshold"] == [2, 1]  # threshold ≈ −58.2
     assert r["per_seed"]["dqn"]["epochs_to_threshold"] == [None, None]
-    lo, hi = r["auc"]["ci95"]
-    assert lo <= r["auc"]["diff"] <= hi and lo > 0
+    lo, hi = r["auc"]["bootstrap_ci95"]
+    assert lo <= r["auc"]["diff"] <= hi and lo > 0  # the bootstrap over 2 seeds excludes 0...
+    assert r["auc"]["n_a"] == r["auc"]["n_b"] == 2
+    assert r["auc"]["perm_p"] == pytest.approx(1 / 3)  # ...2 against 2 cannot go below 1/3
+    w_lo, w_hi = r["auc"]["welch_ci95"]
+    assert w_lo <= r["auc"]["diff"] <= w_hi and not r["auc"]["significant"]
     assert compare.main(["--runs", str(tmp_path), "--task", "basic", "--out",
-                         str(tmp_path / "out"), "--reps", "100"]) == 0
+                         str(tmp_path / "out")]) == 0
     assert "never, never" in (tmp_path / "out" / "compare_basic.md").read_text()
