@@ -92,7 +92,9 @@ def build(results: Path) -> dict[str, Any]:
     units = load_units(results)
     by = cells(units)
     table, verdicts = [], []
-    for (stage, task, arm), us in sorted(by.items()):
+    order = {a: i for i, a in enumerate(ARMS)}
+    for (stage, task, arm), us in sorted(by.items(), key=lambda kv: (
+            kv[0][0], kv[0][1], order.get(kv[0][2], len(order)), kv[0][2])):
         row = dict(stage=stage, task=task, arm=arm, seeds=[u["seed"] for u in us],
                    auc=[u["auc"] for u in us], final=[u["final"] for u in us],
                    diagnostics={k: float(np.mean([u["diagnostics"][k] for u in us
