@@ -32,29 +32,20 @@ def parse(argv: list[str]) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sgrl.actors import EngineFailure
-    from sgrl.checkpoint import CheckpointError
-    from sgrl.experts import DatasetError
-    from sgrl.train import RunError, Stopped, train
+    from experiments import cli
+    from sgrl.train import train
 
     argv = sys.argv[1:] if argv is None else argv
     check = "--check" in argv
-    try:
+
+    def body():
         cfg = parse([a for a in argv if a != "--check"])
         if check:
             resolve(cfg)
-            return 0
-        train(cfg)
-    except (ConfigError, RunError, DatasetError) as e:  # bad input: nothing was done
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (CheckpointError, EngineFailure) as e:  # the machine failed; resumable
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except Stopped as e:
-        print(f"sgrl: {e}", file=sys.stderr)
-        return 128 + e.signum
-    return 0
+        else:
+            train(cfg)
+
+    return cli.exit_status(body)
 
 
 if __name__ == "__main__":

@@ -68,7 +68,7 @@ def parse_list(text: str, valid: tuple[str, ...], what: str) -> list[str]:
     bad = [n for n in names if n not in valid]
     if bad or not names:
         raise ConfigError(f"unknown {what} {bad or text!r}; choose from {', '.join(valid)}"
-                          + (" or all" if what == "task" else ""))
+                          " or all")
     return names
 
 
@@ -100,12 +100,16 @@ def expert_path(args: Args, task: str) -> Path:
 
 def ensure_expert(args: Args, task: str) -> Path:
     """The task's scripted dataset, collected first if it is missing."""
+    return collect_if_missing(expert_path(args, task), task, args.profile)
+
+
+def collect_if_missing(path: Path, task: str, profile: str = "paper") -> Path:
+    """`path`, the scripted expert dataset of (task, profile), collected if it is missing."""
     from sgrl import experts
 
-    path = expert_path(args, task)
     if not path.exists():
         print(f"[{task}] collecting the scripted expert dataset -> {path}", flush=True)
-        experts.run(experts.Args(task=task, profile=args.profile, expert="scripted", out=path))
+        experts.run(experts.Args(task=task, profile=profile, expert="scripted", out=path))
     return path
 
 
@@ -149,10 +153,11 @@ def evaluate_one(args: Args, cfg: Config) -> None:
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
-    from sgrl.train import RunError, Stopped
+    from experiments import cli
 
     args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make paper")
-    try:
+
+    def body():
         tasks = parse_list(args.tasks, TASK_NAMES, "task")
         agents = parse_list(args.agents, AGENTS, "agent")
         preset(args.preset)  # refuse an unknown preset or bad settings before any work
@@ -167,15 +172,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.evaluate:
                 for cfg in configs:
                     evaluate_one(args, cfg)
-    except (ConfigError, RunError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Stopped as e:
-        print(f"sgrl: {e}", file=sys.stderr)
-        return 128 + e.signum
-    print(f"done: `make report ARGS='--runs {Path(args.root) / args.preset}'` builds the "
-          "tables and curves", flush=True)
-    return 0
+
+    status = cli.exit_status(body)
+    if status == 0:
+        print(f"done: `make report ARGS='--runs {Path(args.root) / args.preset}'` builds the "
+              "tables and curves", flush=True)
+    return status
 
 
 if __name__ == "__main__":

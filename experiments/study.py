@@ -41,6 +41,7 @@ from typing import Any
 
 import tyro
 
+from experiments.paper import collect_if_missing, parse_list
 from sgrl.config import Config, ConfigError, preset, resolve
 
 # name -> (agent, Config overrides, what the arm tests). Defaults are the paper's reading.
@@ -102,15 +103,6 @@ class Args:
     """Where study.md, study.json and the plots go."""
 
 
-def parse_names(text: str, valid, what: str) -> list[str]:
-    names = list(valid) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
-    bad = [n for n in names if n not in valid]
-    if bad or not names:
-        raise ConfigError(f"unknown {what} {', '.join(bad) or repr(text)}; choose from "
-                          f"{', '.join(valid)}" + (" or all" if what == "arm" else ""))
-    return names
-
-
 def unit_config(task: str, arm: str, seed: int, root: Path = ROOT, base: str = "cpu",
                 expert_dir: Path = Path("data/experts")) -> Config:
     """The resolved config of one unit (`base`: the preset under `SCHEDULE`; the study's
@@ -164,17 +156,9 @@ def run_unit(cfg: Config, arm: str, results: Path) -> None:
     (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")  # last: marks it done
 
 
-def ensure_expert(task: str, path: Path) -> None:
-    from sgrl import experts
-
-    if not path.exists():
-        print(f"[study] collecting the scripted expert dataset -> {path}", flush=True)
-        experts.run(experts.Args(task=task, profile="paper", expert="scripted", out=path))
-
-
 def run(args: Args) -> int:
-    tasks = parse_names(args.tasks, TASKS, "task")
-    arms = parse_names(args.arms, tuple(ARMS), "arm")
+    tasks = parse_list(args.tasks, TASKS, "task")
+    arms = parse_list(args.arms, tuple(ARMS), "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
     try:
@@ -193,31 +177,25 @@ def run(args: Args) -> int:
     for n, (task, arm, seed) in enumerate(todo[:args.max_units or None]):
         cfg = configs[(task, arm, seed)]
         if cfg.agent != "dqn":
-            ensure_expert(task, Path(cfg.expert))
+            collect_if_missing(Path(cfg.expert), task)
         print(f"[study] unit {n + 1}/{len(todo)}: {task} {arm} seed {seed}", flush=True)
         run_unit(cfg, arm, results)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sgrl.train import RunError, Stopped
+    from experiments import cli, study_report
 
     args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make study")
-    try:
+
+    def body():
         if args.command not in ("run", "report"):
             raise ConfigError(f"unknown command {args.command!r}; choose run or report")
         if args.command == "run":
             run(args)
-        from experiments import study_report
-
         study_report.write(Path(args.results), Path(args.out))
-    except (ConfigError, RunError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Stopped as e:
-        print(f"sgrl: {e}", file=sys.stderr)
-        return 128 + e.signum
-    return 0
+
+    return cli.exit_status(body)
 
 
 if __name__ == "__main__":

@@ -278,6 +278,7 @@ class Run:
         overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
         env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
         self.k = k = cfg.envs_per_seed
+        self.seed_of_row = np.repeat(np.arange(len(self.seeds)), k)  # env row -> its seed
         self.train_envs = EnvGroup(env_fn, self.seeds, seeding.TRAIN_ENVS, cfg.engine_timeout, k)
         # Evaluation plays on one environment per seed whatever k is: its episodes and
         # keys, and so the curves, do not depend on how training gathered experience.
@@ -345,8 +346,7 @@ class Run:
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
-        rows = np.repeat(np.arange(len(self.seeds)), self.k)
-        np.add.at(self.action_counts, (rows, actions), 1)
+        np.add.at(self.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
         if self.learner.uses_memory:
             self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
