@@ -67,7 +67,7 @@ def probe(args: Args) -> dict:
         pixels = subgoals.make_memory(np.asarray(memory.frames), np.asarray(memory.pairs),
                                       pixel_dim=pixel_dim)
         memory = memory.replace(pixel_mean=pixels.pixel_mean, pixel_basis=pixels.pixel_basis,
-                                pixel_keys=pixels.pixel_keys)
+                                pixel_keys=pixels.pixel_keys, pixel_values=pixels.pixel_values)
     obs = random_states(t.cfg.task, t.cfg.profile, args.states, args.seed)
     phi = L.encoder(t.lcfg).apply(params["encoder"], obs)
     cache = memory.cache

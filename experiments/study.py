@@ -65,6 +65,11 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "beyond-pixels-rscale": ("ours", {"similarity": "pixels", "guidance_scale": "reward"},
                              "beyond the paper: as beyond-pixels, and the guidance in the "
                              "task reward's units"),
+    "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
+                                       "guidance_scale": "reward"},
+                              "beyond the paper: as beyond-pixels-rscale, and the guidance "
+                              "reward compares steps in the frames' principal components "
+                              "(a fixed shaping: nothing learned moves it)"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

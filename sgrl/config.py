@@ -82,6 +82,11 @@ class Config:
     guidance_scale: str = "fixed"
     """`fixed` (beta * r^i, the paper) or `reward` (beta * the batch's mean |task reward|
     per step * r^i: the guidance in the task reward's units, whatever the task)."""
+    guidance_space: str = "features"
+    """Where the guidance reward compares the agent's step with the sub-goal: `features`
+    (cos in the extractor's W^v-projected features, the paper) or `pixels` (beyond the
+    paper: cos in the expert frames' principal components, against the mean expert step
+    of the closest expert states; fixed, nothing learned)."""
     target_period: int | None = None
     """Updates between target-network syncs (None: 300 for basic, else 1000)."""
     replay_capacity: int | None = None
@@ -204,6 +209,7 @@ def learner_agent(agent: str) -> str:
 def _check(cfg: Config) -> None:
     from sgrl.learner import (  # (imports jax, starts no runtime)
         GUIDANCE_SCALES,
+        GUIDANCE_SPACES,
         SUBGOALS,
         TPG_RETURNS,
     )
@@ -249,6 +255,8 @@ def _check(cfg: Config) -> None:
         (cfg.tpg_return in TPG_RETURNS, "tpg_return", f"must be one of {TPG_RETURNS}"),
         (cfg.guidance_scale in GUIDANCE_SCALES, "guidance_scale",
          f"must be one of {GUIDANCE_SCALES}"),
+        (cfg.guidance_space in GUIDANCE_SPACES, "guidance_space",
+         f"must be one of {GUIDANCE_SPACES}"),
         (min(cfg.hidden, cfg.key_dim, cfg.value_dim) >= 1, "hidden/key_dim/value_dim",
          "must be >= 1"),
         (cfg.tpg_weight >= 0, "tpg_weight", "must be >= 0"),

@@ -39,6 +39,7 @@ AGENTS = ("ours", "dqn", "lfd")
 TPG_RETURNS = ("nstep", "task")
 GUIDANCE_SCALES = ("fixed", "reward")
 SUBGOALS = ("extract", "constant")
+GUIDANCE_SPACES = ("features", "pixels")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
@@ -121,6 +122,12 @@ class LearnerConfig:
     """Where g comes from (``SUBGOALS``): "extract" (the memory, the method) or
     "constant" (g = 1/√V for every state: the factorized head without sub-goals, a
     control arm; the extractor is then unused and TPG is 0)."""
+    guidance_space: str = "features"
+    """Where the actor's guidance reward r^i compares the agent's step with the sub-goal
+    (``GUIDANCE_SPACES``): "features", cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})) (the
+    paper), or "pixels" (beyond the paper), cos(P(s_{t−1}) − P(s_t), ``pixel_subgoal``)
+    in the expert frames' principal components P: a fixed shaping, a function of the
+    expert data and the frames alone. Q and TPG read the learned g either way."""
     huber_delta: float | None = 1.0
     """Huber δ of the TD loss; None gives the squared loss."""
     eps: float = subgoals.EPS
@@ -451,10 +458,13 @@ def make_act(cfg: LearnerConfig):
     """Returns ``act(params, memory, obs u8[h,w,1], key, epsilon) -> (action i32[], aux)``.
 
     ε-greedy on Q (ours, dqn) or on the policy's logits (lfd). ``aux`` has "phi"
-    f32[H], "g" f32[V] (zeros for dqn/lfd) and "q" f32[A], so the actor can
-    compute the guidance reward without another encoding.
+    f32[H], "g" f32[V] (zeros for dqn/lfd), "q" f32[A], and the state and sub-goal in
+    the guidance reward's space, "guide_x" and "guide_g" (``cfg.guidance_space``: φ
+    and g, or the frame's principal components and ``pixel_subgoal``), so the actor
+    can compute the guidance reward without another encoding.
     """
     enc, head = encoder(cfg, cfg.act_impl), _head(cfg)
+    guide = _guide_space(cfg)
 
     def act(params, memory: Memory | None, obs: jax.Array, key: jax.Array, epsilon):
         phi = enc.apply(params["encoder"], obs[None])[0]  # [H]
@@ -468,9 +478,33 @@ def make_act(cfg: LearnerConfig):
         explore = jax.random.uniform(k_explore) < epsilon
         random_action = jax.random.randint(k_action, (), 0, cfg.num_actions)
         action = jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32)
-        return action, {"phi": phi, "g": g, "q": q}
+        aux = {"phi": phi, "g": g, "q": q, "guide_x": phi, "guide_g": g}
+        if guide == "pixels" and cfg.agent == "ours":
+            aux["guide_x"] = subgoals.pixel_query(memory, obs)
+            aux["guide_g"] = subgoals.pixel_subgoal(memory, obs, cfg.top_k, cfg.eps)
+        return action, aux
 
     return act
+
+
+def _guide_space(cfg: LearnerConfig) -> str:
+    if cfg.guidance_space not in GUIDANCE_SPACES:
+        raise ValueError(f"guidance_space must be one of {GUIDANCE_SPACES}, "
+                         f"got {cfg.guidance_space!r}")
+    return cfg.guidance_space
+
+
+def make_guide_state(cfg: LearnerConfig):
+    """Returns ``guide_state(params, memory, obs u8[h,w,1]) -> x``, a state in the guidance
+    reward's space (act's aux "guide_x"), for a final state that is never acted on."""
+    enc, guide = encoder(cfg, cfg.act_impl), _guide_space(cfg)
+
+    def guide_state(params, memory: Memory | None, obs: jax.Array) -> jax.Array:
+        if guide == "pixels" and cfg.agent == "ours":
+            return subgoals.pixel_query(memory, obs)
+        return enc.apply(params["encoder"], obs[None])[0]
+
+    return guide_state
 
 
 REFRESH_CHUNK = 32
@@ -491,15 +525,20 @@ def _refresh(params, memory: Memory, enc: Encoder, chunk_size: int) -> Memory:
 
 
 def guidance_reward(params, phi_tm1: jax.Array, phi_t: jax.Array, g_tm1: jax.Array,
-                    eps: float = subgoals.EPS) -> jax.Array:
+                    eps: float = subgoals.EPS, space: str = "features") -> jax.Array:
     """The actor's r^i_t = cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})), f32[].
 
     Args:
       params: TrainState.params; without an extractor (dqn, lfd) the reward is 0.
-      phi_tm1, phi_t: f32[H] from ``act``'s aux at t−1 and t.
-      g_tm1: f32[V] from ``act``'s aux at t−1.
+      phi_tm1, phi_t: f32[H] from ``act``'s aux "guide_x" at t−1 and t (φ).
+      g_tm1: f32[V] from ``act``'s aux "guide_g" at t−1.
+      space: ``LearnerConfig.guidance_space``; with "pixels" the aux are the frames'
+        principal components f32[P] and the fixed sub-goal, and the step is compared
+        with it directly, cos(x_{t−1} − x_t, g_{t−1}), without W^v.
     """
     if "extractor" not in params:
         return jnp.zeros((), jnp.float32)
-    d_t = (phi_tm1 - phi_t) @ params["extractor"]["w_v"]
+    d_t = phi_tm1 - phi_t
+    if space == "features":
+        d_t = d_t @ params["extractor"]["w_v"]
     return losses.guidance_reward(d_t, g_tm1, eps)

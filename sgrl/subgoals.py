@@ -51,6 +51,8 @@ class Memory:
         principal components of the expert frames (scaled to [0, 1]), fixed when the
         memory is built; P = 0 unless ``make_memory(pixel_dim=P)``.
       pixel_keys: f32[N, P], each pair's ŝ_i in those components (``similarity="pixels"``).
+      pixel_values: f32[N, P], each pair's ŝ_i − ŝ'_i in those components (the sub-goal
+        of ``pixel_subgoal``, for ``guidance_space="pixels"``).
     """
 
     frames: jax.Array
@@ -60,6 +62,7 @@ class Memory:
     pixel_mean: jax.Array
     pixel_basis: jax.Array
     pixel_keys: jax.Array
+    pixel_values: jax.Array
 
 
 def pixel_components(frames: np.ndarray, dim: int, sample: int = 2048):
@@ -107,19 +110,22 @@ def make_memory(frames, pairs, mask=None, hidden: int = 64, pixel_dim: int = 0) 
     D = int(np.prod(frames.shape[1:]))
     if pixel_dim > 0:
         mean, basis = pixel_components(frames, pixel_dim)
-        keys = (frames[pairs[:, 0]].reshape(len(pairs), -1) / np.float32(255.0) - mean) @ basis
+        project = lambda i: (frames[i].reshape(len(i), -1) / np.float32(255.0) - mean) @ basis  # noqa: E731
+        keys = project(pairs[:, 0])
+        vals = keys - project(pairs[:, 1])
     else:
         mean, basis = np.zeros(D, np.float32), np.zeros((D, 0), np.float32)
-        keys = np.zeros((len(pairs), 0), np.float32)
+        keys = vals = np.zeros((len(pairs), 0), np.float32)
     return Memory(jnp.asarray(frames), jnp.asarray(pairs), jnp.asarray(mask), cache,
-                  jnp.asarray(mean), jnp.asarray(basis), jnp.asarray(keys, jnp.float32))
+                  jnp.asarray(mean), jnp.asarray(basis), jnp.asarray(keys, jnp.float32),
+                  jnp.asarray(vals, jnp.float32))
 
 
 def seed_axes(memory: Memory) -> Memory:
     """The ``jax.vmap`` in_axes prefix of a memory whose cache and mask carry ``[S]``."""
     del memory
     return Memory(frames=None, pairs=None, mask=0, cache=0, pixel_mean=None,
-                  pixel_basis=None, pixel_keys=None)
+                  pixel_basis=None, pixel_keys=None, pixel_values=None)
 
 
 def broadcast_seeds(memory: Memory, num_seeds: int) -> Memory:
@@ -282,3 +288,22 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     g_hat = jax.nn.relu(weights @ values(extractor_params, memory, idx))  # [V]
     g, g_norm = safe_normalize(g_hat, eps)
     return g, {"idx": idx, "weights": weights, "scores": top, "g_norm": g_norm}
+
+
+def pixel_subgoal(memory: Memory, obs: jax.Array, k: int = 5,
+                  eps: float = EPS) -> jax.Array:
+    """A fixed sub-goal of one state in the expert frames' principal components, f32[P].
+
+    The mean of ŝ_i − ŝ'_i over the k expert pairs whose ŝ_i is closest to ``obs``
+    (exact top-k, valid pairs only), normalized (0 when no pair is valid or the mean is
+    below ``eps``). It uses no parameter: a function of the expert data and the frame
+    alone, so the guidance reward built on it (``guidance_space="pixels"``, beyond the
+    paper) does not move as the agent learns.
+    """
+    if memory.pixel_keys.shape[-1] == 0:
+        raise ValueError("pixel_subgoal needs a memory built with make_memory(pixel_dim=P > 0)")
+    idx = top_k_pairs(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
+                      memory.mask, k)
+    valid = memory.mask[idx].astype(jnp.float32)
+    mean = valid @ memory.pixel_values[idx] / jnp.maximum(jnp.sum(valid), 1.0)
+    return safe_normalize(mean, eps)[0]

@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -123,7 +124,7 @@ def _write_atomic(path: Path, text: str) -> None:
 # no other method field).
 LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "guidance_scale", "target_period", "top_k",
                   "similarity", "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight",
-                  "tpg_return", "tpg_baseline", "huber_delta")
+                  "tpg_return", "tpg_baseline", "guidance_space", "huber_delta")
 
 
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
@@ -150,7 +151,7 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
     if cfg.top_k > len(states.pairs):
         raise ConfigError(f"--top-k {cfg.top_k} exceeds the {len(states.pairs)} pairs of "
                           f"{cfg.expert}; lower it or collect more expert data")
-    pixel_dim = cfg.pixel_dim if cfg.similarity == "pixels" else 0
+    pixel_dim = cfg.pixel_dim if "pixels" in (cfg.similarity, cfg.guidance_space) else 0
     memory = subgoals.make_memory(states.frames, states.pairs, hidden=cfg.hidden,
                                   pixel_dim=pixel_dim)
     memory = subgoals.broadcast_seeds(memory, S)
@@ -192,10 +193,12 @@ class Learner:
 
         self.act = jax.jit(mesh.shard_map(act_all, (0, axes, 0, 0, None, None), 0),
                            compiler_options=L.compiler_options("act"))
-        enc = L.encoder(lcfg, lcfg.act_impl)
-        encode = jax.vmap(lambda p, o: enc.apply(p["encoder"], o))  # o: [k, ...] per seed
-        self.encode = jax.jit(mesh.shard_map(encode, 0, 0))
-        guidance = jax.vmap(jax.vmap(L.guidance_reward, in_axes=(None, 0, 0, 0)))  # [S, k]
+        # A final state in the guidance reward's space (it is never acted on).
+        guide_state = jax.vmap(jax.vmap(L.make_guide_state(lcfg), in_axes=(None, None, 0)),
+                               in_axes=(0, axes, 0))  # obs: [S, k, ...]
+        self.guide_state = jax.jit(mesh.shard_map(guide_state, (0, axes, 0), 0))
+        reward = partial(L.guidance_reward, eps=lcfg.eps, space=lcfg.guidance_space)
+        guidance = jax.vmap(jax.vmap(reward, in_axes=(None, 0, 0, 0)))  # [S, k]
         self.guidance = jax.jit(mesh.shard_map(guidance, 0, 0))
         self.refresh = jax.jit(mesh.shard_map(make_refresh_seeds(lcfg), (0, axes), axes),
                                compiler_options=L.compiler_options("refresh"))
@@ -341,7 +344,7 @@ class Run:
             # (Conditions on seeds are agreed across processes: every process must launch
             # the same jitted programs in the same order. With one process `any` is free.)
             if self.learner.uses_memory and self.mesh.any(self.pending.any()):
-                self._store_guidance(self.prev_phi, aux["phi"], self.prev_g, self.pending)
+                self._store_guidance(self.prev_phi, aux["guide_x"], self.prev_g, self.pending)
             actions = self.mesh.local(actions).reshape(-1)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
@@ -349,11 +352,12 @@ class Run:
         np.add.at(self.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
         if self.learner.uses_memory:
-            self.prev_phi, self.prev_g, self.pending = aux["phi"], aux["g"], ~ended
+            self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
+            self.pending = ~ended
             if self.mesh.any(ended.any()):  # the final state is never acted on: encode it
-                phi_final = self.learner.encode(self.state.params,
-                                                self.mesh.shard(self.streams(next_obs)))
-                self._store_guidance(aux["phi"], phi_final, aux["g"], ended)
+                x_final = self.learner.guide_state(self.state.params, self.memory,
+                                                   self.mesh.shard(self.streams(next_obs)))
+                self._store_guidance(aux["guide_x"], x_final, aux["guide_g"], ended)
         for i in np.flatnonzero(ended):
             self.train_returns[i // self.k].append(float(finished[i]))
         with self.timed("env_time"):

@@ -269,7 +269,8 @@ def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
 @pytest.mark.parametrize("over", [
     dict(similarity="l2"), dict(subgoal="constant", beta=0.0), dict(tpg_return="task"),
     dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None),
-    dict(guidance_scale="reward"), dict(similarity="pixels")])
+    dict(guidance_scale="reward"), dict(similarity="pixels"),
+    dict(similarity="pixels", guidance_space="pixels")])
 def test_method_choices_update_and_diagnose(memory, over):
     """Each study arm's learner runs an update and its diagnostics, finite, in their ranges."""
     cfg = dataclasses.replace(CFG, **over)
@@ -313,6 +314,38 @@ def test_reward_scaled_guidance_weighs_r_i_in_the_task_rewards_units():
     scaled = dataclasses.replace(CFG, guidance_scale="reward")
     assert float(learner.guidance_weight(fixed, hp, batch)) == pytest.approx(0.5)
     assert float(learner.guidance_weight(scaled, hp, batch)) == pytest.approx(2.0)
+
+
+def test_pixel_guidance_compares_steps_with_the_nearest_expert_steps(memory):
+    """guidance_space="pixels": act's guide_g is the normalized mean ŝ_i − ŝ'_i of the k
+    pairs nearest the frame (in the principal components), and r^i its cosine with the
+    agent's own step there; parameters play no part."""
+    cfg = dataclasses.replace(CFG, guidance_space="pixels")
+    frames = np.asarray(memory.frames)
+    basis, mean = np.asarray(memory.pixel_basis), np.asarray(memory.pixel_mean)
+    proj = lambda f: (f.reshape(-1) / np.float32(255.0) - mean) @ basis  # noqa: E731
+    act = jax.jit(learner.make_act(cfg))
+    aux = {}
+    for seed in (6, 7):  # two parameter draws: the same sub-goal and reward
+        params = init(jax.random.key(seed), cfg, SHAPE).params
+        _, a0 = act(params, memory, jnp.asarray(frames[3]), jax.random.key(0), 0.0)
+        _, a1 = act(params, memory, jnp.asarray(frames[4]), jax.random.key(0), 0.0)
+        aux[seed] = a0, a1, float(learner.guidance_reward(
+            params, a0["guide_x"], a1["guide_x"], a0["guide_g"], space="pixels"))
+    a0, a1, r = aux[6]
+    keys = np.asarray(memory.pixel_keys)
+    near = np.argsort(np.linalg.norm(keys - proj(frames[3]), axis=1))[:cfg.top_k]
+    step = np.mean([proj(frames[i]) - proj(frames[i + 1]) for i in near], 0)
+    np.testing.assert_allclose(a0["guide_x"], proj(frames[3]), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(a0["guide_g"], step / np.linalg.norm(step), rtol=1e-4, atol=1e-5)
+    d = proj(frames[3]) - proj(frames[4])  # frames 3 → 4 is expert pair 3: near its own step
+    assert r == pytest.approx(d @ step / np.linalg.norm(d) / np.linalg.norm(step), abs=1e-4)
+    assert r == pytest.approx(aux[7][2], abs=1e-6)
+    guide_state = jax.jit(learner.make_guide_state(cfg))
+    np.testing.assert_allclose(guide_state(init(jax.random.key(6), cfg, SHAPE).params, memory,
+                                           jnp.asarray(frames[4])), a1["guide_x"], atol=1e-5)
+    with pytest.raises(ValueError, match="pixel_dim"):
+        subgoals.pixel_subgoal(subgoals.make_memory(frames, [[0, 1]] * 5), jnp.asarray(frames[0]))
 
 
 def test_pixel_similarity_chooses_the_expert_states_nearest_the_frame(memory):

@@ -99,15 +99,17 @@ def test_every_arm_resolves_to_its_own_choices():
 @pytest.mark.slow
 def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, expert_file):
     args = [sys.executable, "-m", "experiments.study", "run", "--preset", "smoke",
-            "--tasks", "basic", "--arms", "ours-l2", "--seeds", "0",
+            "--tasks", "basic", "--arms", "beyond-pixel-guidance", "--seeds", "0",
             "--root", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
             "--out", str(tmp_path / "out"), "--expert-dir", str(expert_file.parent)]
     first = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
-    unit = tmp_path / "results" / "basic" / "ours-l2" / "seed0"
+    unit = tmp_path / "results" / "basic" / "beyond-pixel-guidance" / "seed0"
     lines = [json.loads(x) for x in (unit / "metrics.jsonl").read_text().splitlines()]
     assert [m["epoch"] for m in lines] == [0, 1]
-    assert json.loads((unit / "config.json").read_text())["similarity"] == "l2"
+    config = json.loads((unit / "config.json").read_text())
+    assert (config["similarity"], config["guidance_space"]) == ("pixels", "pixels")
+    assert any(m["guidance_mean"] != 0 for m in lines)  # the pixel guidance reached the replay
     assert json.loads((unit / "unit.json").read_text())["expert_sha256"]
     assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
@@ -116,8 +118,8 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     # The probe of the trained unit: φ's geometry and the distinct pairs per similarity.
     from experiments import memory_probe
 
-    out = memory_probe.probe(memory_probe.Args(str(tmp_path / "runs" / "basic" / "ours-l2" /
-                                                   "seed0"), states=16))
+    out = memory_probe.probe(memory_probe.Args(str(tmp_path / "runs" / "basic" /
+                                                   "beyond-pixel-guidance" / "seed0"), states=16))
     for sim in ("dot", "l2", "pixels"):
         assert 1 <= out[f"distinct_pairs_{sim}"] <= 16 * out["top_k"]
     assert out["agent_phi_spread_norm"][1] > 0 and out["mean_distance"] >= 0
