@@ -18,8 +18,9 @@ def exit_status(body: Callable[[], object]) -> int:
     from sgrl.actors import EngineFailure
     from sgrl.checkpoint import CheckpointError
     from sgrl.config import ConfigError
-    from sgrl.experts import DatasetError
-    from sgrl.train import RunError, Stopped
+    from sgrl.datasets import DatasetError
+    from sgrl.runs import RunError
+    from sgrl.train import Stopped
 
     try:
         body()

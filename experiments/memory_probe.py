@@ -55,7 +55,7 @@ def random_states(task: str, profile: str, n: int, seed: int) -> np.ndarray:
 def probe(args: Args) -> dict:
     from sgrl import learner as L
     from sgrl import subgoals
-    from sgrl.train import load_trained
+    from sgrl.runs import load_trained
 
     t = load_trained(args.run_dir)
     if t.lcfg.agent != "ours":

@@ -132,7 +132,7 @@ def train_one(cfg: Config) -> None:
 def evaluate_one(args: Args, cfg: Config) -> None:
     """Writes the run's eval_best.json, and for ours its dropout.json and selfteach.json."""
     from sgrl import evaluation, selfteach
-    from sgrl.train import load_trained
+    from sgrl.runs import load_trained
 
     start = time.perf_counter()
     trained = load_trained(cfg.run_dir)

@@ -26,7 +26,7 @@ import numpy as np
 
 from experiments import stats
 from experiments.report import ANCHORS, iqm
-from experiments.study import ARMS, STAGES, TASKS
+from experiments.study_grid import ARMS, STAGES, TASKS
 from sgrl.logs import read_metrics
 
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
@@ -138,7 +138,7 @@ def markdown(report: dict[str, Any]) -> str:
     out = ["# The study: why `ours` learns slower or faster than `dqn`", "",
            f"{len(units)} finished units (one seed each) from `results/study/`, on commit(s) "
            f"{', '.join(f'`{c}`' for c in commits) or '—'}. Schedule: "
-           "`experiments/study.py` (`SCHEDULE`). AUC = mean evaluation return over all "
+           "`experiments/study_grid.py` (`SCHEDULE`). AUC = mean evaluation return over all "
            "epochs (5 episodes each, ε = 0.05); final = mean of the last 5 epochs. "
            "Differences are arm − `dqn` on the same stage's seeds: Welch's 95% t-interval "
            "and p, the permutation p (exact where every relabelling can be enumerated), "

@@ -31,6 +31,7 @@ import numpy as np
 from sgrl import learner as L
 from sgrl import seeding, subgoals
 from sgrl.actors import EnvGroup
+from sgrl.runs import load_trained
 
 EVAL_EPSILON = 0.05
 BEST_FILE = "eval_best.json"
@@ -181,7 +182,7 @@ def evaluate_trained(trained, episodes: int, *, which: str = "best",
     """Test returns of a run's models, for each memory fraction in `keeps`.
 
     Args:
-      trained: `sgrl.train.load_trained(run_dir)`.
+      trained: `sgrl.runs.load_trained(run_dir)`.
       episodes: E per seed.
       which: "best" (each seed's best model) or "latest".
       keeps: fractions of the trained memory's pairs kept (ignored by dqn/lfd).
@@ -254,8 +255,6 @@ def best_scores(run_dir: str | os.PathLike, episodes: int = 100,
     Returns:
       The JSON object: provenance, settings, "returns" [S][E], and `summarize`'s fields.
     """
-    from sgrl.train import load_trained
-
     path = Path(run_dir) / BEST_FILE
     trained = trained or load_trained(run_dir)
     cached = read_json(path)
@@ -288,8 +287,6 @@ def memory_dropout(run_dir: str | os.PathLike, episodes: int = 100,
       The JSON object: provenance, settings, "keeps" {str(keep): {"returns" [S][E],
       "pairs_kept" [S], summarize's fields}}.
     """
-    from sgrl.train import load_trained
-
     path = Path(run_dir) / DROPOUT_FILE
     trained = trained or load_trained(run_dir)
     settings = dict(episodes=episodes, epsilon=epsilon, keep_fractions=list(keeps))

@@ -40,6 +40,7 @@ import optax
 from sgrl import learner as L
 from sgrl import losses, subgoals
 from sgrl.networks import DQNHead, FactorizedQ, PolicyHead
+from sgrl.runs import load_trained
 
 RESULT_FILE = "selfteach.json"
 STUDENT_TAG = 0x5E1F  # folded into key(seed): the student's init and minibatch keys
@@ -268,8 +269,6 @@ def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),
       "returns" [S][E] and `evaluation.summarize`'s fields.
     """
     from sgrl import evaluation as E
-    from sgrl.train import load_trained
-
     trained = trained or load_trained(run_dir)
     settings = dict(episodes=episodes, epsilon=epsilon, selfteach=dataclasses.asdict(scfg))
     path = Path(run_dir) / RESULT_FILE

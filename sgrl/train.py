@@ -32,9 +32,10 @@ from sgrl import allocator, parallel, seeding, subgoals
 from sgrl import learner as L
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
-from sgrl.config import Config, ConfigError, learner_agent, resolve
+from sgrl.config import Config, resolve
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
+from sgrl.runs import RunError, learner_config, load_memory, make_refresh_seeds
 
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
@@ -43,10 +44,6 @@ RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints", "devices")
 # Where an epoch's wall time goes; `host_time` in metrics.jsonl is the rest (replay
 # sampling and writes, guidance bookkeeping, logging, Python).
 TIMERS = ("env_time", "act_time", "update_time", "refresh_time", "eval_time")
-
-
-class RunError(RuntimeError):
-    """The run cannot start or continue; the message says why and what to do."""
 
 
 class Stopped(Exception):
@@ -119,51 +116,6 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-# The method's choices that `Config` hands to the learner, by name (tests/test_cli.py
-# checks that every one exists in both with the same default, and that the learner has
-# no other method field).
-LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "guidance_scale", "target_period", "top_k",
-                  "similarity", "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight",
-                  "tpg_return", "tpg_baseline", "guidance_space", "huber_delta")
-
-
-def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
-    return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
-                           **{name: getattr(cfg, name) for name in LEARNER_FIELDS})
-
-
-def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
-    """The [S]-seeded expert memory, and the expert's actions for `lfd` (else None).
-
-    `dqn` reads no expert data: it gets a one-pair, fully masked memory.
-    """
-    from sgrl import experts
-
-    S = len(seeds)
-    if cfg.agent == "dqn":
-        memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
-                                      mask=np.zeros(1, bool), hidden=cfg.hidden)
-        return subgoals.broadcast_seeds(memory, S), None
-    if not Path(cfg.expert).exists():
-        raise RunError(f"expert dataset {cfg.expert} does not exist: make it with "
-                       f"`make expert TASK={cfg.task}` (or pass --expert PATH)")
-    states = experts.load_states(cfg.expert, task=cfg.task, profile=cfg.profile)
-    if cfg.top_k > len(states.pairs):
-        raise ConfigError(f"--top-k {cfg.top_k} exceeds the {len(states.pairs)} pairs of "
-                          f"{cfg.expert}; lower it or collect more expert data")
-    pixel_dim = cfg.pixel_dim if "pixels" in (cfg.similarity, cfg.guidance_space) else 0
-    memory = subgoals.make_memory(states.frames, states.pairs, hidden=cfg.hidden,
-                                  pixel_dim=pixel_dim)
-    memory = subgoals.broadcast_seeds(memory, S)
-    if cfg.memory_keep < 1:
-        # Each seed drops its own pairs, once, before learning starts (ours-half-data).
-        keep = np.stack([seeding.rng(s, seeding.DROP_PAIRS)
-                         .random(len(states.pairs)) < cfg.memory_keep for s in seeds])
-        memory = memory.replace(mask=memory.mask & keep)
-    actions = experts.load_actions(cfg.expert) if cfg.agent == "lfd" else None
-    return memory, actions
-
-
 class Learner:
     """The jitted, seed-vmapped learner functions of one run, shard-parallel over `mesh`.
 
@@ -208,22 +160,6 @@ class Learner:
         if self.uses_memory:
             chosen = jax.vmap(L.make_chosen(lcfg), in_axes=(0, 0, axes))
             self.chosen = jax.jit(mesh.shard_map(chosen, (0, 0, axes), 0))
-
-
-def make_refresh_seeds(lcfg: L.LearnerConfig):
-    """`refresh(params [S], memory [S]) -> memory`: each seed's cache re-encoded by its φ."""
-    refresh = L.make_refresh(lcfg)
-
-    def refresh_seeds(params, memory):
-        # Seeds in turn inside one program: a vmapped refresh (batched per-seed
-        # convolutions over F frames) took 1.27 x the seeds' refreshes in turn here.
-        def one(p_and_mask):
-            p, mask = p_and_mask
-            return refresh(p, memory.replace(mask=mask, cache=memory.cache[0])).cache
-
-        return memory.replace(cache=jax.lax.map(one, (params, memory.mask)))
-
-    return refresh_seeds
 
 
 def _finite_or_unchanged(update):
@@ -611,68 +547,6 @@ class Run:
         self.checkpointer.close()
         self.train_envs.close()
         self.eval_envs.close()
-
-
-# ------------------------------------------------------------------ trained models
-@dataclasses.dataclass(frozen=True)
-class Trained:
-    """A run's learned parameters, as its newest readable checkpoint holds them.
-
-    Attributes:
-      cfg: the run's resolved config; lcfg: its learner config.
-      params, best_params: [S]-stacked parameters, latest and each seed's best.
-      memory: the [S]-seeded expert memory (cache and mask as trained: the cache is
-        φ of the latest parameters' last refresh).
-      best_memory: the same memory with each seed's cache re-encoded by its best
-        parameters' encoder — the memory the best model is defined with. (The latest
-        cache would give the best model another model's keys.)
-      best_epoch, best_return: per seed, when the best model was evaluated and its return.
-      step: environment steps per seed at the checkpoint.
-    """
-
-    cfg: Config
-    lcfg: L.LearnerConfig
-    params: Any
-    best_params: Any
-    memory: subgoals.Memory
-    best_memory: subgoals.Memory
-    best_epoch: np.ndarray
-    best_return: np.ndarray
-    step: int
-
-
-def load_trained(run_dir: str | os.PathLike) -> Trained:
-    """Loads a run directory's models for evaluation (no environment is started)."""
-    from sgrl.tasks import get_task
-
-    path = Path(run_dir) / "config.json"
-    if not path.exists():
-        raise RunError(f"{run_dir} is not an sgrl run directory (no config.json)")
-    cfg = Config(**json.loads(path.read_text()))
-    seeds = [cfg.seed + i for i in range(cfg.seeds)]
-    memory, _ = load_memory(cfg, seeds)
-    lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
-    state = jax.vmap(lambda k: L.init(k, lcfg))(jax.vmap(jax.random.key)(jnp.asarray(seeds)))
-    target = {"train": state, "cache": memory.cache, "mask": memory.mask,
-              "best_params": state.params}
-    checkpointer = Checkpointer(run_dir, cfg.keep_checkpoints)
-    try:
-        out = checkpointer.restore(target, None)
-    finally:
-        checkpointer.close()
-    if out is None:
-        raise RunError(f"{run_dir} has no checkpoint yet")
-    step, item, _, host, _ = out
-    hosts = host.get("processes", [host])  # (one record per process that trained it)
-    memory = memory.replace(cache=item["cache"], mask=item["mask"])
-    best_memory = memory
-    if lcfg.agent == "ours":
-        refresh = jax.jit(make_refresh_seeds(lcfg), compiler_options=L.compiler_options("refresh"))
-        best_memory = refresh(item["best_params"], memory)
-    return Trained(cfg=cfg, lcfg=lcfg, params=item["train"].params,
-                   best_params=item["best_params"], memory=memory, best_memory=best_memory,
-                   best_epoch=np.concatenate([h["best_epoch"] for h in hosts]),
-                   best_return=np.concatenate([h["best_return"] for h in hosts]), step=step)
 
 
 # ------------------------------------------------------------------------ the loop

@@ -18,7 +18,7 @@ def _clear_chex_trace_counter():
 @pytest.fixture(scope="session")
 def expert_file(tmp_path_factory) -> Path:
     """A small scripted-expert dataset of basic (timeout 60 tics, as the smoke preset)."""
-    from sgrl import envs, experts
+    from sgrl import datasets, envs, experts
 
     path = tmp_path_factory.mktemp("data") / "basic-paper-scripted.npz"
     env = envs.make("basic", "paper", privileged=True, timeout=60)
@@ -28,5 +28,5 @@ def expert_file(tmp_path_factory) -> Path:
                                seed=0, max_episodes=50, max_pairs=300, progress=False)
     finally:
         env.close()
-    experts.save(path, data)
+    datasets.save(path, data)
     return path

@@ -79,7 +79,8 @@ def test_a_run_from_before_a_config_field_existed_still_resumes(tmp_path):
     import dataclasses
     import json
 
-    from sgrl.train import RunError, prepare_run_dir
+    from sgrl.runs import RunError
+    from sgrl.train import prepare_run_dir
 
     cfg = resolve(dataclasses.replace(preset("smoke"), run_dir=str(tmp_path / "run")))
     assert prepare_run_dir(cfg) is False
@@ -119,7 +120,7 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     import dataclasses
 
     from sgrl import learner
-    from sgrl.train import LEARNER_FIELDS, learner_config
+    from sgrl.runs import LEARNER_FIELDS, learner_config
 
     cfg_fields = {f.name: f.default for f in dataclasses.fields(Config)}
     l_fields = {f.name: f.default for f in dataclasses.fields(learner.LearnerConfig)}

@@ -62,18 +62,18 @@ def test_dropout_evaluation_does_not_recompile():
 
 @pytest.mark.slow
 def test_only_lfd_reads_expert_actions(expert_file, tmp_path, monkeypatch):
-    from sgrl import experts
+    from sgrl import datasets
     from sgrl.config import preset
     from sgrl.train import train
 
     calls = []
-    real = experts.load_actions
+    real = datasets.load_actions
 
     def spy(path, *args, **kwargs):
         calls.append(str(path))
         return real(path, *args, **kwargs)
 
-    monkeypatch.setattr(experts, "load_actions", spy)
+    monkeypatch.setattr(datasets, "load_actions", spy)
     base = dataclasses.replace(preset("smoke"), epochs=1, steps_per_epoch=12, plot=False,
                                expert=str(expert_file))
     for agent in ("ours", "ours-half-data"):

@@ -8,8 +8,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from sgrl import envs, experts, scripted
-from sgrl.experts import DatasetError, ExpertStates
+from sgrl import datasets, envs, experts, scripted
+from sgrl.datasets import DatasetError, ExpertStates
 
 
 def ALWAYS_ATTACK(obs, privileged):  # noqa: N802  (basic: action 1 presses ATTACK)
@@ -41,7 +41,7 @@ def basic_dataset(basic_env):
 @pytest.fixture
 def saved_file(tmp_path, basic_dataset):
     """A real collected basic dataset, saved to a temp directory."""
-    return experts.save(tmp_path / "d.npz", basic_dataset), basic_dataset
+    return datasets.save(tmp_path / "d.npz", basic_dataset), basic_dataset
 
 
 # --------------------------------------------------------------------------- format
@@ -49,10 +49,10 @@ def saved_file(tmp_path, basic_dataset):
 
 def test_round_trip(saved_file):
     path, dataset = saved_file
-    states = experts.load_states(path, task="basic", profile="paper")
+    states = datasets.load_states(path, task="basic", profile="paper")
     for name in ("frames", "pairs", "episode_starts", "returns"):
         np.testing.assert_array_equal(getattr(states, name), dataset.arrays[name])
-    np.testing.assert_array_equal(experts.load_actions(path), dataset.arrays["actions"])
+    np.testing.assert_array_equal(datasets.load_actions(path), dataset.arrays["actions"])
     assert states.meta["task"] == "basic" and states.meta["expert"] == "scripted"
     assert states.meta["num_actions"] == 4 and states.frames.shape[1:] == (80, 80, 1)
     assert not states.frames.flags.writeable
@@ -67,12 +67,12 @@ def _rewrite(path, *, meta_edit=None, arrays_edit=None, rehash=True):
     if arrays_edit:
         arrays_edit(arrays)
     if rehash:
-        meta["array_sha256"] = {k: experts._array_digest(v) for k, v in arrays.items()}
+        meta["array_sha256"] = {k: datasets._array_digest(v) for k, v in arrays.items()}
     if meta_edit:
         meta_edit(meta)
     if rehash:
-        meta["checksum"] = experts._meta_checksum(meta)
-    np.savez_compressed(path, **arrays, meta=experts._encode_meta(meta))
+        meta["checksum"] = datasets._meta_checksum(meta)
+    np.savez_compressed(path, **arrays, meta=datasets._encode_meta(meta))
 
 
 def _set(key, value):
@@ -124,7 +124,7 @@ def test_load_refuses(saved_file, edit, kwargs, message):
     if edit:
         _rewrite(path, **edit)
     with pytest.raises(DatasetError, match=message) as info:
-        experts.load_states(path, **kwargs)
+        datasets.load_states(path, **kwargs)
     assert str(path) in str(info.value) and "python -m sgrl.experts" in str(info.value)
 
 
@@ -134,17 +134,17 @@ def test_load_refuses_truncated_file(saved_file, keep):
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
     with pytest.raises(DatasetError, match="truncated"):
-        experts.load_states(path)
+        datasets.load_states(path)
     with pytest.raises(DatasetError, match="truncated"):
-        experts.load_actions(path)
+        datasets.load_actions(path)
 
 
 def test_load_refuses_missing_and_non_npz(tmp_path):
     with pytest.raises(DatasetError, match="no such expert dataset"):
-        experts.load_states(tmp_path / "absent.npz")
+        datasets.load_states(tmp_path / "absent.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
     with pytest.raises(DatasetError, match="truncated"):
-        experts.load_states(tmp_path / "junk.npz")
+        datasets.load_states(tmp_path / "junk.npz")
 
 
 def test_dataset_error_is_value_error():
@@ -165,21 +165,21 @@ def _crashing_writer(real):
 
 def test_atomic_write_crash_leaves_no_file(tmp_path, monkeypatch, basic_dataset):
     dataset = basic_dataset
-    monkeypatch.setattr(experts, "_write_npz", _crashing_writer(experts._write_npz))
+    monkeypatch.setattr(datasets, "_write_npz", _crashing_writer(datasets._write_npz))
     with pytest.raises(KeyboardInterrupt):
-        experts.save(tmp_path / "d.npz", dataset)
+        datasets.save(tmp_path / "d.npz", dataset)
     assert list(tmp_path.iterdir()) == []  # neither the final name nor a temp file
 
 
 def test_atomic_write_crash_keeps_existing_file(saved_file, monkeypatch, basic_env):
     path, _ = saved_file
     before = path.read_bytes()
-    monkeypatch.setattr(experts, "_write_npz", _crashing_writer(experts._write_npz))
+    monkeypatch.setattr(datasets, "_write_npz", _crashing_writer(datasets._write_npz))
     with pytest.raises(KeyboardInterrupt):
-        experts.save(path, _collect(basic_env, max_episodes=1, seed=5))
+        datasets.save(path, _collect(basic_env, max_episodes=1, seed=5))
     assert path.read_bytes() == before
     assert sorted(p.name for p in path.parent.iterdir()) == ["d.npz"]
-    experts.load_states(path)
+    datasets.load_states(path)
 
 
 # --------------------------------------------------------------------------- no action leak
@@ -195,7 +195,7 @@ def test_states_api_exposes_no_actions(saved_file, monkeypatch):
         return real_getitem(self, key)
 
     monkeypatch.setattr(np.lib.npyio.NpzFile, "__getitem__", spy)
-    states = experts.load_states(path)
+    states = datasets.load_states(path)
     assert "actions" not in read
     # The object: exactly the contracted fields, none of them holds the actions.
     assert ExpertStates._fields == ("frames", "pairs", "episode_starts", "returns", "meta")
@@ -210,9 +210,9 @@ def test_states_api_exposes_no_actions(saved_file, monkeypatch):
 def test_corrupt_actions_do_not_affect_states(saved_file):
     path, _ = saved_file
     _rewrite(path, arrays_edit=lambda a: a["actions"].__setitem__(0, 2), rehash=False)
-    experts.load_states(path)  # never reads the action array
+    datasets.load_states(path)  # never reads the action array
     with pytest.raises(DatasetError, match="checksum mismatch in array 'actions'"):
-        experts.load_actions(path)
+        datasets.load_actions(path)
 
 
 # --------------------------------------------------------------------------- collection
@@ -261,7 +261,7 @@ def test_npz_members(saved_file):
     path, _ = saved_file
     with zipfile.ZipFile(path) as z:
         names = sorted(n.removesuffix(".npy") for n in z.namelist())
-    assert names == sorted([*experts._SPECS, "meta"])
+    assert names == sorted([*datasets._SPECS, "meta"])
 
 
 # --------------------------------------------------------------------------- experts vs random

@@ -146,7 +146,7 @@ def test_two_processes_with_jax_distributed_train_two_seeds_together(one_device,
     which reads the multi-host checkpoint (each process its own replay shard and host
     record); the result is still the one-process sweep's run.
     """
-    from sgrl.train import load_trained
+    from sgrl.runs import load_trained
 
     run = tmp_path / "two"
     for epochs in ("1", "2"):

@@ -10,7 +10,8 @@ import pytest
 
 from sgrl.config import preset
 from sgrl.logs import deterministic_fields
-from sgrl.train import RunError, train
+from sgrl.runs import RunError
+from sgrl.train import train
 
 pytestmark = pytest.mark.slow
 

@@ -198,7 +198,7 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
                                                                          expert_file):
     """`--envs-per-seed 2`: two replay streams per seed; a SIGINT and resume changes nothing."""
     from sgrl import selfteach
-    from sgrl.train import load_trained
+    from sgrl.runs import load_trained
 
     args = lambda run: smoke(run, expert_file, "--seeds", "2", "--epochs", "2",  # noqa: E731
                              "--envs-per-seed", "2")
@@ -232,7 +232,7 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
     import jax
 
     from sgrl import learner as L
-    from sgrl.train import load_trained
+    from sgrl.runs import load_trained
 
     trained = load_trained(reference)
     # The encoder the refresh runs (oneDNN's bf16 products where built: L.refresh_math).

@@ -1,0 +1,51 @@
+"""The study's grid: its arms, stages, tasks and schedule (`make study` runs it,
+`experiments.study_report` reads it).
+
+**Stages.** Screening trains every arm on seeds 0–2; confirmation trains the arms that
+matter on seeds 10–19, which screening never used, so that no verdict is chosen and
+tested on the same data. `dqn` and `ours` are part of every stage: every comparison is
+on the same code, seeds and expert data.
+
+**Schedule** (``SCHEDULE``): the `cpu` preset (one update per 2 environment steps,
+ε × 0.9 per epoch, 5 evaluation episodes) for 30 epochs, 3,000 updates. On this
+2-core machine, with the cores shared with test runs, basic's first units took 304 s
+(`dqn`) and 527 s (`ours`), the sum of their `epoch_time`s; in the `cpu` preset's
+3-seed runs (`results/cpu_3seeds_runs`) `dqn` first scored above 0 on basic at epochs
+17, 23 and 24, so 30 epochs cover the part of the curve where "faster" is decided.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# name -> (agent, Config overrides, what the arm tests). Defaults are the paper's reading.
+ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "dqn": ("dqn", {}, "the baseline"),
+    "ours": ("ours", {}, "the method as DESIGN.md reads the paper"),
+    "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
+    "ours-frozen": ("ours", {"tpg_weight": 0.0}, "the extractor never trains (TPG off)"),
+    "ours-const-g": ("ours", {"subgoal": "constant", "beta": 0.0},
+                     "g = 1/√V, β = 0: the factorized head alone (should match dqn)"),
+    "ours-l2": ("ours", {"similarity": "l2"}, "top-k by the closest keys (the paper's KD-tree)"),
+    "ours-baseline": ("ours", {"tpg_baseline": True}, "TPG on R_t − max_a Q(s_t, a)"),
+    "ours-task-return": ("ours", {"tpg_return": "task"},
+                         "TPG on the window's task rewards, no guidance-trained bootstrap"),
+    "ours-beta0.05": ("ours", {"beta": 0.05}, "a 10× smaller guidance weight"),
+    "ours-refresh20": ("ours", {"memory_refresh": 20}, "the memory re-encoded every 20 updates"),
+    # Beyond the paper: where the diagnostics point (docs/method.md, "The study").
+    "beyond-pixels": ("ours", {"similarity": "pixels"},
+                      "beyond the paper: the top-k by the closest expert frames (fixed "
+                      "principal components), not by the learned keys"),
+    "beyond-pixels-rscale": ("ours", {"similarity": "pixels", "guidance_scale": "reward"},
+                             "beyond the paper: as beyond-pixels, and the guidance in the "
+                             "task reward's units"),
+    "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
+                                       "guidance_scale": "reward"},
+                              "beyond the paper: as beyond-pixels-rscale, and the guidance "
+                              "reward compares steps in the frames' principal components "
+                              "(a fixed shaping: nothing learned moves it)"),
+}
+STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
+TASKS = ("basic", "defend_center")
+SCHEDULE = dict(epochs=30)
+"""Overrides of the `cpu` preset for every unit (the module docstring says why)."""

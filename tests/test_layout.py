@@ -1,0 +1,90 @@
+"""The import rule of docs/interfaces.md ("Who imports whom"), on every import statement.
+
+Module-level and function-local imports alike: a function-local import is still an
+edge, and a cycle hidden in a function is still a cycle.
+"""
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# docs/interfaces.md's layers as one order: a module imports only modules before it.
+ORDER = ("tasks", "seeding", "allocator", "reaper", "onednn", "checkpoint", "logs",
+         "networks", "subgoals", "losses", "learner",
+         "config", "datasets", "envs", "scripted", "actors", "replay", "parallel",
+         "runs", "evaluation", "selfteach", "experts", "train")
+METHOD = ("networks", "subgoals", "losses", "learner")
+METHOD_THIRD_PARTY = {"jax", "flax", "optax", "chex", "numpy"}
+
+
+def _imports(path: Path, package: str) -> set[str]:
+    """Every module that ``path`` imports, as dotted names (relative imports resolved)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join([package, base]).strip(".")
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)  # `from sgrl import x`
+    return out
+
+
+def _sgrl_edges() -> dict[str, set[str]]:
+    edges = {}
+    for path in sorted((ROOT / "sgrl").glob("*.py")):
+        if path.stem == "__init__":
+            continue
+        names = _imports(path, "sgrl")
+        edges[path.stem] = {n.split(".")[1] for n in names
+                            if n.startswith("sgrl.") and n.split(".")[1] in ORDER}
+    return edges
+
+
+def test_every_sgrl_module_has_a_place_in_the_layers():
+    modules = {p.stem for p in (ROOT / "sgrl").glob("*.py")} - {"__init__"}
+    assert modules == set(ORDER), (
+        f"add {sorted(modules - set(ORDER))} to ORDER here and to docs/interfaces.md "
+        f"(or drop {sorted(set(ORDER) - modules)})")
+
+
+def test_sgrl_imports_go_down_the_layers_only():
+    rank = {m: i for i, m in enumerate(ORDER)}
+    up = [f"sgrl/{m}.py imports sgrl.{t}" for m, targets in _sgrl_edges().items()
+          for t in sorted(targets) if rank[t] >= rank[m]]
+    assert not up, "imports against docs/interfaces.md's layers: " + "; ".join(up)
+
+
+def test_the_library_never_imports_experiments_and_the_method_no_machine():
+    for path in (ROOT / "sgrl").glob("*.py"):
+        names = _imports(path, "sgrl")
+        assert not any(n.split(".")[0] == "experiments" for n in names), path
+        if path.stem in METHOD:
+            third = {n.split(".")[0] for n in names} - {"sgrl", "__future__"}
+            stdlib = {n for n in third if n in __import__("sys").stdlib_module_names}
+            assert third - stdlib <= METHOD_THIRD_PARTY, (path, third - stdlib)
+
+
+def test_experiments_import_each_other_without_cycles():
+    edges = {}
+    for path in (ROOT / "experiments").glob("*.py"):
+        names = _imports(path, "experiments")
+        edges[path.stem] = {n.split(".")[1] for n in names
+                            if n.startswith("experiments.") and len(n.split(".")) > 1}
+    edges = {m: {t for t in ts if t in edges and t != m} for m, ts in edges.items()}
+    done, path = set(), []
+
+    def visit(m):
+        assert m not in path, "import cycle: " + " -> ".join([*path[path.index(m):], m])
+        if m in done:
+            return
+        path.append(m)
+        for t in sorted(edges[m]):
+            visit(t)
+        path.pop()
+        done.add(m)
+
+    for m in sorted(edges):
+        visit(m)
