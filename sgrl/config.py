@@ -13,6 +13,9 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from sgrl.learner import GUIDANCE_SCALES, GUIDANCE_SPACES, SUBGOALS, TPG_RETURNS, Method
+from sgrl.subgoals import SIMILARITIES
+
 # Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
 # A new variant of a learner is one entry here.
 AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
@@ -43,8 +46,9 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
-class Config:
-    """One training run (all seeds of it)."""
+class Config(Method):
+    """One training run (all seeds of it): the method's choices (`sgrl.learner.Method`,
+    defined once there) and everything about the run."""
 
     preset: str = "paper"
     """Which preset this config started from (paper, cpu, smoke); recorded, not read."""
@@ -73,20 +77,6 @@ class Config:
     """Transitions per update and seed."""
     lr: float | None = None
     """Adam learning rate (None: the task's, from the paper)."""
-    gamma: float = 0.99
-    """Discount."""
-    n_step: int = 5
-    """Steps in the bootstrapped return."""
-    beta: float = 0.5
-    """Weight of the guidance reward in the n-step return."""
-    guidance_scale: str = "fixed"
-    """`fixed` (beta * r^i, the paper) or `reward` (beta * the batch's mean |task reward|
-    per step * r^i: the guidance in the task reward's units, whatever the task)."""
-    guidance_space: str = "features"
-    """Where the guidance reward compares the agent's step with the sub-goal: `features`
-    (cos in the extractor's W^v-projected features, the paper) or `pixels` (beyond the
-    paper: cos in the expert frames' principal components, against the mean expert step
-    of the closest expert states; fixed, nothing learned)."""
     target_period: int | None = None
     """Updates between target-network syncs (None: 300 for basic, else 1000)."""
     replay_capacity: int | None = None
@@ -106,33 +96,8 @@ class Config:
     every update). None: 1 on a GPU, where a refresh is cheap, else 0."""
     memory_keep: float = 1.0
     """Fraction of expert pairs kept (ours-half-data sets 0.5)."""
-    top_k: int = 5
-    """Sub-goal extractor: nearest expert pairs used."""
-    similarity: str = "dot"
-    """How the top-k chooses pairs: `dot` (largest inner product with the key), `l2` (the
-    closest keys, the paper's KD-tree) or `pixels` (beyond the paper: the expert states
-    closest in the frames' principal components). docs/method.md says why `dot` is the
-    default."""
     pixel_dim: int = 32
     """Principal components of the expert frames that `--similarity pixels` searches in."""
-    subgoal: str = "extract"
-    """`extract` (g from the expert memory) or `constant` (g = 1/sqrt(V) everywhere: the
-    factorized head without sub-goals, a control for the study)."""
-    hidden: int = 64
-    """H, the width of the encoder's features."""
-    key_dim: int = 16
-    """K, the dimension of the extractor's keys."""
-    value_dim: int = 8
-    """V, the dimension of the extractor's values and sub-goals."""
-    tpg_weight: float = 1.0
-    """Weight of the TPG loss (0 freezes the extractor at its initialization)."""
-    tpg_return: str = "nstep"
-    """R_t of the TPG loss: `nstep` (task rewards + the target network's bootstrap) or
-    `task` (the window's task rewards alone, no bootstrap)."""
-    tpg_baseline: bool = False
-    """Subtract max_a Q(s_t, a) from R_t in the TPG loss (an advantage)."""
-    huber_delta: float | None = 1.0
-    """Huber delta of the TD loss (None: the squared loss)."""
     expert: str = ""
     """Expert dataset file ('' means data/experts/<task>-<profile>-scripted.npz)."""
     timeout: int | None = None
@@ -207,14 +172,6 @@ def learner_agent(agent: str) -> str:
 
 
 def _check(cfg: Config) -> None:
-    from sgrl.learner import (  # (imports jax, starts no runtime)
-        GUIDANCE_SCALES,
-        GUIDANCE_SPACES,
-        SUBGOALS,
-        TPG_RETURNS,
-    )
-    from sgrl.subgoals import SIMILARITIES
-
     rules = [
         (cfg.seeds >= 1, "seeds", "must be >= 1"),
         (cfg.epochs >= 1, "epochs", "must be >= 1"),

@@ -76,15 +76,12 @@ def compiler_options(kind: str = "update") -> dict:
 
 
 @dataclasses.dataclass(frozen=True)
-class LearnerConfig:
-    """Static settings of the learner (hashable: safe to close over in jit)."""
+class Method:
+    """The method's choices, each defined once: ``LearnerConfig`` and ``sgrl.config.Config``
+    inherit them, so every one is a command-line flag and a ``config.json`` field with
+    the same default (docs/method.md, "Method choices"). The learning rate and the
+    target period are the task's protocol (``Config`` fills them per task)."""
 
-    agent: str = "ours"
-    """"ours" (sub-goals + factorized Q + TPG), "dqn" (same φ, Q = Wφ + b) or "lfd" (BC)."""
-    num_actions: int = 4
-    """A, including the no-op."""
-    lr: float = 1e-3
-    """Adam learning rate (initial value; traced in opt_state, may differ per seed)."""
     gamma: float = 0.99
     """Discount γ (initial value of hparams["gamma"])."""
     n_step: int = 5
@@ -96,16 +93,28 @@ class LearnerConfig:
     "reward", β · mean|r| · r^i, with mean|r| the batch's mean absolute task reward per
     step (no gradient): the same β then weighs the guidance against the task reward
     on a task of −4 per step (basic) and on one of a reward per kill (defend_center)."""
-    target_period: int = 1000
-    """The target network copies the online one every this many updates."""
+    guidance_space: str = "features"
+    """Where the actor's guidance reward r^i compares the agent's step with the sub-goal
+    (``GUIDANCE_SPACES``): "features", cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})) (the
+    paper), or "pixels" (beyond the paper), cos(P(s_{t−1}) − P(s_t), ``pixel_subgoal``)
+    in the expert frames' principal components P: a fixed shaping, a function of the
+    expert data and the frames alone. Q and TPG read the learned g either way."""
+    top_k: int = 5
+    """How many memory pairs the softmax attends to."""
+    similarity: str = "dot"
+    """How the top-k chooses pairs (``sgrl.subgoals.SIMILARITIES``): "dot" (largest
+    ⟨q, k_i⟩), "l2" (closest keys, the paper's KD-tree) or "pixels" (beyond the paper:
+    the expert states closest in the frames' principal components)."""
+    subgoal: str = "extract"
+    """Where g comes from (``SUBGOALS``): "extract" (the memory, the method) or
+    "constant" (g = 1/√V for every state: the factorized head without sub-goals, a
+    control arm; the extractor is then unused and TPG is 0)."""
     hidden: int = 64
     """H, the width of φ."""
     key_dim: int = 16
     """K, the dimension of keys k_i = W^k φ(ŝ_i)."""
     value_dim: int = 8
     """V, the dimension of values and sub-goals."""
-    top_k: int = 5
-    """How many memory pairs the softmax attends to."""
     tpg_weight: float = 1.0
     """Weight of the TPG loss (hparams["tpg_weight"]); it only reaches W^k, W^v anyway."""
     tpg_return: str = "nstep"
@@ -115,21 +124,24 @@ class LearnerConfig:
     on the guidance reward too)."""
     tpg_baseline: bool = False
     """Use R_t − max_a Q(s_t, a) (an advantage) instead of R_t in the TPG loss."""
-    similarity: str = "dot"
-    """How the top-k chooses pairs: "dot" (largest ⟨q, k_i⟩) or "l2" (closest keys,
-    the paper's KD-tree); ``sgrl.subgoals.SIMILARITIES``."""
-    subgoal: str = "extract"
-    """Where g comes from (``SUBGOALS``): "extract" (the memory, the method) or
-    "constant" (g = 1/√V for every state: the factorized head without sub-goals, a
-    control arm; the extractor is then unused and TPG is 0)."""
-    guidance_space: str = "features"
-    """Where the actor's guidance reward r^i compares the agent's step with the sub-goal
-    (``GUIDANCE_SPACES``): "features", cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})) (the
-    paper), or "pixels" (beyond the paper), cos(P(s_{t−1}) − P(s_t), ``pixel_subgoal``)
-    in the expert frames' principal components P: a fixed shaping, a function of the
-    expert data and the frames alone. Q and TPG read the learned g either way."""
     huber_delta: float | None = 1.0
     """Huber δ of the TD loss; None gives the squared loss."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig(Method):
+    """Static settings of the learner (hashable: safe to close over in jit): the method's
+    choices (``Method``), the agent and its action count, the task's learning rate and
+    target period, and the backend's choices (how the same function is computed)."""
+
+    agent: str = "ours"
+    """"ours" (sub-goals + factorized Q + TPG), "dqn" (same φ, Q = Wφ + b) or "lfd" (BC)."""
+    num_actions: int = 4
+    """A, including the no-op."""
+    lr: float = 1e-3
+    """Adam learning rate (initial value; traced in opt_state, may differ per seed)."""
+    target_period: int = 1000
+    """The target network copies the online one every this many updates."""
     eps: float = subgoals.EPS
     """Norms below this count as zero (g = 0, cos = 0)."""
     encoder_impl: str = "auto"

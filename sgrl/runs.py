@@ -26,12 +26,9 @@ class RunError(RuntimeError):
     """The run cannot start or continue; the message says why and what to do."""
 
 
-# The method's choices that `Config` hands to the learner, by name (tests/test_cli.py
-# checks that every one exists in both with the same default, and that the learner has
-# no other method field).
-LEARNER_FIELDS = ("lr", "gamma", "n_step", "beta", "guidance_scale", "target_period", "top_k",
-                  "similarity", "subgoal", "hidden", "key_dim", "value_dim", "tpg_weight",
-                  "tpg_return", "tpg_baseline", "guidance_space", "huber_delta")
+# What `Config` hands the learner by name: the method's choices (`sgrl.learner.Method`,
+# which both inherit) and the task's learning rate and target period.
+LEARNER_FIELDS = (*(f.name for f in dataclasses.fields(L.Method)), "lr", "target_period")
 
 
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:

@@ -115,24 +115,25 @@ def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_pa
 
 
 def test_every_method_choice_reaches_the_learner_with_one_default():
-    """Each method field the learner reads is a Config field (on the command line and in
-    config.json) with the same default; the learner's other fields are its backend's."""
+    """Each method field is defined once (`learner.Method`), and both `Config` (the command
+    line, config.json) and `LearnerConfig` take it from there; the learner's other
+    fields are the task's protocol and its backend's."""
     import dataclasses
 
     from sgrl import learner
     from sgrl.runs import LEARNER_FIELDS, learner_config
 
-    cfg_fields = {f.name: f.default for f in dataclasses.fields(Config)}
-    l_fields = {f.name: f.default for f in dataclasses.fields(learner.LearnerConfig)}
+    method = {f.name for f in dataclasses.fields(learner.Method)}
+    assert issubclass(Config, learner.Method) and issubclass(learner.LearnerConfig, learner.Method)
+    for cls in (Config, learner.LearnerConfig):  # inherited, never redefined
+        assert not method & set(vars(cls).get("__annotations__", {})), cls
+    l_fields = {f.name for f in dataclasses.fields(learner.LearnerConfig)}
     backend = {"agent", "num_actions", "eps", "encoder_impl", "act_impl", "refresh_math",
                "seed_vmap"}
-    assert set(l_fields) - backend == set(LEARNER_FIELDS)
-    for name in LEARNER_FIELDS:
-        if name not in ("lr", "target_period"):  # (None in Config: the task's value)
-            assert cfg_fields[name] == l_fields[name], name
+    assert l_fields - backend == set(LEARNER_FIELDS) == method | {"lr", "target_period"}
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,
-                top_k=3, guidance_scale="reward", beta=0.1)
+                top_k=3, guidance_scale="reward", beta=0.1, guidance_space="pixels")
     lcfg = learner_config(resolve(dataclasses.replace(preset("smoke"), **over)), 4)
     assert {k: getattr(lcfg, k) for k in over} == over
     with pytest.raises(ConfigError, match="--similarity must be one of"):
