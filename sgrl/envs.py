@@ -411,6 +411,14 @@ def make(task: str | Task, profile: str = "paper", **overrides: Any) -> DoomEnv:
     return DoomEnv(task, profile, **overrides)
 
 
+def factory(task: str, profile: str = "paper", timeout: int | None = None):
+    """A run's environment factory: ``factory(...)() -> DoomEnv`` (``timeout`` in tics
+    overrides the task's; None keeps it). Training, evaluation and self-teaching build
+    their environments with it unless the caller passes its own ``env_fn``."""
+    overrides = {} if timeout is None else {"timeout": timeout}
+    return lambda: make(task, profile, **overrides)
+
+
 def _camel(name: str) -> str:
     return "".join(part.title() for part in name.split("_"))
 

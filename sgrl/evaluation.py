@@ -28,8 +28,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from sgrl import envs, seeding, subgoals
 from sgrl import learner as L
-from sgrl import seeding, subgoals
 from sgrl.actors import EnvGroup
 from sgrl.runs import load_trained
 
@@ -112,12 +112,6 @@ def summarize(returns: np.ndarray) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- the host loop
-def env_fn_for(cfg) -> Callable[[], Any]:
-    """Builds the run's environments (its task, profile and timeout)."""
-    from sgrl import envs
-
-    overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
-    return lambda: envs.make(cfg.task, cfg.profile, **overrides)
 
 
 class Evaluator:
@@ -194,7 +188,8 @@ def evaluate_trained(trained, episodes: int, *, which: str = "best",
     params = {"best": trained.best_params, "latest": trained.params}[which]
     trained_memory = {"best": trained.best_memory, "latest": trained.memory}[which]
     seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]
-    evaluator = Evaluator(trained.lcfg, env_fn_for(trained.cfg), seeds)
+    evaluator = Evaluator(trained.lcfg, envs.factory(trained.cfg.task, trained.cfg.profile,
+                                                 trained.cfg.timeout), seeds)
     try:
         out = {}
         for keep in keeps:

@@ -37,8 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sgrl import envs, losses, subgoals
 from sgrl import learner as L
-from sgrl import losses, subgoals
 from sgrl.networks import DQNHead, FactorizedQ, PolicyHead
 from sgrl.runs import load_trained
 
@@ -286,8 +286,8 @@ def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),
                                  f"{np.round(loss, 3).tolist()}", flush=True)) if verbose else None
     params, info = train_student(seeds, trained.lcfg, teacher, states, labels, scfg, log)
     train_time = time.perf_counter() - start
-    evaluator = E.Evaluator(student_config(trained.lcfg), E.env_fn_for(trained.cfg), seeds,
-                            memory_free=True)
+    env_fn = envs.factory(trained.cfg.task, trained.cfg.profile, trained.cfg.timeout)
+    evaluator = E.Evaluator(student_config(trained.lcfg), env_fn, seeds, memory_free=True)
     try:
         returns = evaluator.run(params, None, episodes, epsilon)
     finally:

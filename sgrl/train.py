@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import allocator, parallel, seeding, subgoals
+from sgrl import allocator, envs, parallel, seeding, subgoals
 from sgrl import learner as L
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
@@ -199,9 +199,7 @@ def epsilon(cfg: Config, epoch: int) -> float:
 class Run:
     """One training run of S seeds: its environments, buffers, learner and counters."""
 
-    def __init__(self, cfg: Config):
-        from sgrl import envs
-
+    def __init__(self, cfg: Config, env_fn=None):
         self.cfg = cfg
         # Everything that can refuse the run comes before the run directory is touched.
         self.mesh = mesh = parallel.SeedMesh(cfg.seeds, cfg.devices)
@@ -214,8 +212,7 @@ class Run:
         self.seeds = [self.all_seeds[i] for i in mesh.local_seeds]
         self.memory = mesh.put(memory, subgoals.seed_axes(memory))
         self.expert_actions = expert_actions
-        overrides = {} if cfg.timeout is None else {"timeout": cfg.timeout}
-        env_fn = lambda: envs.make(cfg.task, cfg.profile, **overrides)  # noqa: E731
+        env_fn = env_fn or envs.factory(cfg.task, cfg.profile, cfg.timeout)
         self.k = k = cfg.envs_per_seed
         self.seed_of_row = np.repeat(np.arange(len(self.seeds)), k)  # env row -> its seed
         self.train_envs = EnvGroup(env_fn, self.seeds, seeding.TRAIN_ENVS, cfg.engine_timeout, k)
@@ -550,11 +547,18 @@ class Run:
 
 
 # ------------------------------------------------------------------------ the loop
-def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
+def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
     """Trains `cfg.seeds` seeds of `cfg.agent` on `cfg.task`, resuming `cfg.run_dir` if it exists.
 
     Args:
-      cfg: the run's config (task defaults are filled by `resolve`).
+      cfg: the run's config (task defaults are filled by `resolve`). The run is a
+        function of it: every seed is `cfg.seed + i`, so there is no key argument.
+      env_fn: `env_fn() -> gymnasium.Env`, called once per environment (and again
+        when an engine is restarted); an env's `reset(seed=...)` must make the episode
+        a function of the seed and the actions, with u8[h, w, 1] observations and
+        `cfg.task`'s Discrete actions. None: `sgrl.envs.factory(cfg.task, cfg.profile,
+        cfg.timeout)`, ViZDoom. A custom `env_fn` is not recorded in `config.json`:
+        resuming such a run needs the same `env_fn` again.
       progress_fn: optional `progress_fn(epoch, lines)` called after each epoch.
 
     Returns:
@@ -564,7 +568,7 @@ def train(cfg: Config, progress_fn=None) -> tuple[Any, list[dict[str, Any]]]:
 
     parallel.initialize()  # (before any JAX computation, when the environment asks for it)
     cfg = resolve(cfg, backend=parallel.backend())
-    run = Run(cfg)
+    run = Run(cfg, env_fn)
     primary = run.mesh.primary
     try:
         warnings = run.restore() if run.resume else []
