@@ -45,6 +45,13 @@ HYPOTHESES = (
     ("H4 g moves under the Q head (a fresher cache helps)", "ours-refresh20", "ours", +1),
     ("H4 (a constant g removes the harm)", "ours-const-g", "ours", +1),
     ("H4 (an untrained, fixed extractor does no worse)", "ours-frozen", "ours", +1),
+    # Beyond the paper, where the diagnostics pointed (g did not depend on the state;
+    # the guidance was ~2% of basic's target).
+    ("B1 a state-dependent choice of pairs (pixels) helps", "beyond-pixels", "ours", +1),
+    ("B2 the guidance in the task reward's units helps", "beyond-pixels-rscale",
+     "beyond-pixels", +1),
+    ("B3 a fixed shaping in the frames' components helps", "beyond-pixel-guidance",
+     "beyond-pixels-rscale", +1),
 )
 
 

@@ -112,6 +112,38 @@ def summarize(returns: np.ndarray) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- the host loop
+def play_episodes(envs: EnvGroup, plan, act: Callable[[np.ndarray, int], np.ndarray],
+                  agree: Callable[[bool], bool] = bool) -> list[list[float]]:
+    """Plays the episodes of ``plan`` on ``envs``, one environment per seed: the one
+    evaluation loop of training (each epoch) and of testing (``Evaluator``).
+
+    Args:
+      envs: an ``EnvGroup`` with one environment per seed.
+      plan: per seed, its episodes' seeds, played in that order.
+      act: ``act(obs u8[S, h, w, 1], step) -> actions i32[S]``; ``step`` counts the
+        loop's steps from 0 (the caller's acting keys derive from it).
+      agree: turns "a seed still plays" into the same answer on every process (a
+        multi-process run passes ``SeedMesh.any``).
+
+    Returns:
+      Per seed, each episode's return, in ``plan`` order.
+    """
+    episodes = np.asarray([len(p) for p in plan])
+    returns: list[list[float]] = [[] for _ in plan]
+    done = np.zeros(len(plan), int)
+    for i, seeds in enumerate(plan):
+        envs.reset(i, int(seeds[0]))
+    step = 0
+    while agree((done < episodes).any()):
+        _, _, term, trunc, finished = envs.step(act(envs.obs, step), done < episodes)
+        for i in np.flatnonzero(term | trunc):
+            returns[i].append(float(finished[i]))
+            done[i] += 1
+            if done[i] < episodes[i]:
+                envs.reset(i, int(plan[i][done[i]]))
+        step += 1
+    return returns
+
 
 
 class Evaluator:
@@ -148,23 +180,10 @@ class Evaluator:
         Returns:
           f64[S, E], each episode's return, in episode-seed order.
         """
-        envs, S = self.envs, len(self.seeds)
         plan = [episode_seeds(s, episodes) for s in self.seeds]
-        returns = np.zeros((S, episodes))
-        done = np.zeros(S, int)
-        for i in range(S):
-            envs.reset(i, int(plan[i][0]))
-        step = 0
-        while (done < episodes).any():
-            actions, _ = self.act(params, memory, envs.obs, self.seed_array, step, epsilon)
-            _, _, term, trunc, finished = envs.step(np.asarray(actions), done < episodes)
-            for i in np.flatnonzero(term | trunc):
-                returns[i, done[i]] = finished[i]
-                done[i] += 1
-                if done[i] < episodes:
-                    envs.reset(i, int(plan[i][done[i]]))
-            step += 1
-        return returns
+        act = lambda obs, step: np.asarray(  # noqa: E731
+            self.act(params, memory, obs, self.seed_array, step, epsilon)[0])
+        return np.asarray(play_episodes(self.envs, plan, act), np.float64).reshape(-1, episodes)
 
     def close(self) -> None:
         self.envs.close()

@@ -33,6 +33,7 @@ from sgrl import learner as L
 from sgrl.actors import EnvGroup
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, resolve
+from sgrl.evaluation import play_episodes
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
 from sgrl.runs import RunError, learner_config, load_memory, make_refresh_seeds
@@ -401,24 +402,13 @@ class Run:
     # ------------------------------------------------------------- evaluation
     def evaluate(self, epoch: int) -> list[list[float]]:
         """The same `eval_episodes` episodes per seed, played ε-greedily (eval_epsilon)."""
-        envs_, E = self.eval_envs, self.cfg.eval_episodes
-        done = np.zeros(len(self.seeds), int)
-        returns: list[list[float]] = [[] for _ in self.seeds]
-        for i in range(len(self.seeds)):
-            envs_.reset(i, self.eval_seeds[i][0])
-        step = 0
-        while self.mesh.any((done < E).any()):
+        def act(obs, step):
             actions, _ = self.learner.act(self.state.params, self.memory,
-                                          self.mesh.shard(envs_.obs[:, None]), self.eval_keys,
+                                          self.mesh.shard(obs[:, None]), self.eval_keys,
                                           epoch * 1_000_000 + step, self.cfg.eval_epsilon)
-            _, _, term, trunc, finished = envs_.step(self.mesh.local(actions)[:, 0], done < E)
-            for i in np.flatnonzero(term | trunc):
-                returns[i].append(float(finished[i]))
-                done[i] += 1
-                if done[i] < E:
-                    envs_.reset(i, self.eval_seeds[i][done[i]])
-            step += 1
-        return returns
+            return self.mesh.local(actions)[:, 0]
+
+        return play_episodes(self.eval_envs, self.eval_seeds, act, self.mesh.any)
 
     # --------------------------------------------------------------- logging
     def epoch_lines(self, epoch: int, eval_returns, epoch_time: float,
