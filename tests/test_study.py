@@ -123,3 +123,7 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     for sim in ("dot", "l2", "pixels"):
         assert 1 <= out[f"distinct_pairs_{sim}"] <= 16 * out["top_k"]
     assert out["agent_phi_spread_norm"][1] > 0 and out["mean_distance"] >= 0
+    for space in ("features", "pixels"):  # one mean r^i per action of basic, a cosine
+        per_action = out[f"guidance_by_action_{space}"]
+        assert len(per_action) <= 4 and all(-1 <= x <= 1 for x in per_action if x == x)
+        assert all(-1 <= x <= 1 for x in out[f"guidance_expert_{space}"] if x == x)
