@@ -32,9 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from sgrl.config import AGENTS
 from sgrl.tasks import TASK_NAMES
 
-AGENT_ORDER = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data", "beyond-pixels")
+# The baselines first, then every agent of `sgrl.config.AGENT_TABLE` in its order.
+AGENT_ORDER = ("dqn", "lfd", *(a for a in AGENTS if a not in ("dqn", "lfd")))
 # DESIGN.md, "Paper Table 1 (game score, best model)".
 PAPER_TABLE1 = {
     "dqn": dict(basic=82.5, corridor=2071, defend_center=11.82, health=1628,

@@ -27,6 +27,10 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     # Beyond the paper: the top-k over the expert frames' principal components
     # (docs/method.md, "Method choices, and what the study found").
     "beyond-pixels": ("ours", {"similarity": "pixels"}),
+    # ... and the guidance reward as a fixed shaping in those components, in the task
+    # reward's units (the study's arm of the same name).
+    "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
+                                       "guidance_scale": "reward"}),
 }
 AGENTS = tuple(AGENT_TABLE)
 PRESETS = ("paper", "cpu", "smoke")
@@ -57,8 +61,9 @@ class Config(Method):
     profile: str = "paper"
     """Environment settings: `paper` (gym-doom 2017) or `vizdoom` (stock scenario files)."""
     agent: str = "ours"
-    """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped)
-    or beyond-pixels (beyond the paper: similarity = pixels)."""
+    """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped),
+    or beyond the paper: beyond-pixels (similarity = pixels) and beyond-pixel-guidance (and
+    guidance_space = pixels, guidance_scale = reward)."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
