@@ -44,6 +44,10 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                               "beyond the paper: as beyond-pixels-rscale, and the guidance "
                               "reward compares steps in the frames' principal components "
                               "(a fixed shaping: nothing learned moves it)"),
+    "control-bonus": ("ours", {"similarity": "pixels", "guidance_space": "constant",
+                               "guidance_scale": "reward", "beta": 0.33},
+                      "a control for beyond-pixel-guidance: its mean bonus per step "
+                      "(β · mean r^i = 0.5 · 0.66 on basic) with no expert information"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

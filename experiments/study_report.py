@@ -52,6 +52,8 @@ HYPOTHESES = (
      "beyond-pixels", +1),
     ("B3 a fixed shaping in the frames' components helps", "beyond-pixel-guidance",
      "beyond-pixels-rscale", +1),
+    ("B4 that shaping helps by the expert's states, not by its mean bonus",
+     "beyond-pixel-guidance", "control-bonus", +1),
 )
 
 

@@ -39,7 +39,7 @@ AGENTS = ("ours", "dqn", "lfd")
 TPG_RETURNS = ("nstep", "task")
 GUIDANCE_SCALES = ("fixed", "reward")
 SUBGOALS = ("extract", "constant")
-GUIDANCE_SPACES = ("features", "pixels")
+GUIDANCE_SPACES = ("features", "pixels", "constant")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
@@ -98,7 +98,9 @@ class Method:
     (``GUIDANCE_SPACES``): "features", cos(W^v(φ(s_{t−1}) − φ(s_t)), g(s_{t−1})) (the
     paper), or "pixels" (beyond the paper), cos(P(s_{t−1}) − P(s_t), ``pixel_subgoal``)
     in the expert frames' principal components P: a fixed shaping, a function of the
-    expert data and the frames alone. Q and TPG read the learned g either way."""
+    expert data and the frames alone; or "constant", r^i = 1 at every step (a control:
+    the same bonus per step as a shaping whose mean is 1, with no expert information).
+    Q and TPG read the learned g either way."""
     top_k: int = 5
     """How many memory pairs the softmax attends to."""
     similarity: str = "dot"
@@ -544,12 +546,14 @@ def guidance_reward(params, phi_tm1: jax.Array, phi_t: jax.Array, g_tm1: jax.Arr
       params: TrainState.params; without an extractor (dqn, lfd) the reward is 0.
       phi_tm1, phi_t: f32[H] from ``act``'s aux "guide_x" at t−1 and t (φ).
       g_tm1: f32[V] from ``act``'s aux "guide_g" at t−1.
-      space: ``LearnerConfig.guidance_space``; with "pixels" the aux are the frames'
-        principal components f32[P] and the fixed sub-goal, and the step is compared
-        with it directly, cos(x_{t−1} − x_t, g_{t−1}), without W^v.
+      space: ``LearnerConfig.guidance_space``; "constant" gives 1; with "pixels" the aux
+        are the frames' principal components f32[P] and the fixed sub-goal, and the step
+        is compared with it directly, cos(x_{t−1} − x_t, g_{t−1}), without W^v.
     """
     if "extractor" not in params:
         return jnp.zeros((), jnp.float32)
+    if space == "constant":
+        return jnp.ones((), jnp.float32)
     d_t = phi_tm1 - phi_t
     if space == "features":
         d_t = d_t @ params["extractor"]["w_v"]

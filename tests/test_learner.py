@@ -270,7 +270,7 @@ def test_learning_check_ours_td_loss_falls_tenfold(jit_update):
     dict(similarity="l2"), dict(subgoal="constant", beta=0.0), dict(tpg_return="task"),
     dict(tpg_baseline=True), dict(tpg_weight=0.0), dict(huber_delta=None),
     dict(guidance_scale="reward"), dict(similarity="pixels"),
-    dict(similarity="pixels", guidance_space="pixels")])
+    dict(similarity="pixels", guidance_space="pixels"), dict(guidance_space="constant")])
 def test_method_choices_update_and_diagnose(memory, over):
     """Each study arm's learner runs an update and its diagnostics, finite, in their ranges."""
     cfg = dataclasses.replace(CFG, **over)
@@ -341,6 +341,8 @@ def test_pixel_guidance_compares_steps_with_the_nearest_expert_steps(memory):
     d = proj(frames[3]) - proj(frames[4])  # frames 3 → 4 is expert pair 3: near its own step
     assert r == pytest.approx(d @ step / np.linalg.norm(d) / np.linalg.norm(step), abs=1e-4)
     assert r == pytest.approx(aux[7][2], abs=1e-6)
+    assert float(learner.guidance_reward(params, a0["guide_x"], a1["guide_x"], a0["guide_g"],
+                                         space="constant")) == 1.0
     guide_state = jax.jit(learner.make_guide_state(cfg))
     np.testing.assert_allclose(guide_state(init(jax.random.key(6), cfg, SHAPE).params, memory,
                                            jnp.asarray(frames[4])), a1["guide_x"], atol=1e-5)
