@@ -12,6 +12,12 @@ on the same code, seeds and expert data.
 (`dqn`) and 527 s (`ours`), the sum of their `epoch_time`s; in the `cpu` preset's
 3-seed runs (`results/cpu_3seeds_runs`) `dqn` first scored above 0 on basic at epochs
 17, 23 and 24, so 30 epochs cover the part of the curve where "faster" is decided.
+
+**One unit at a time.** Two units side by side on the 2 cores each ran 4–5 × slower
+than alone (an `ours` epoch of basic: 12 s alone, 45–60 s beside another unit, the
+`epoch_time`s of `results/study/basic/*/seed0`): both processes' thread pools spin
+for the same cores. A grid therefore runs its units in turn, and a test run beside a
+unit slows it the same way.
 """
 
 from __future__ import annotations
