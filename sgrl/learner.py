@@ -158,7 +158,8 @@ class LearnerConfig(Method):
     """Products of the memory refresh's convolutions: "fp32", "bf16" (oneDNN only:
     bf16 products, f32 accumulation, ~3e-3 relative error in φ) or "auto" (bf16 where
     the refresh runs on oneDNN). The cache is a snapshot that is already stale between
-    refreshes; bf16 makes the refresh fit the 20-update budget (docs/method.md)."""
+    refreshes; bf16 makes the refresh fit the 20-update budget (docs/method.md). bf16
+    is oneDNN's hint: a CPU without AVX512-BF16 or AMX computes the same call in f32."""
     seed_vmap: str = "auto"
     """How ``jax.vmap(update)`` runs: "map" (the whole update once per seed, one
     ``lax.map`` body: buffers reused across seeds), "loop" (the same, unrolled in one

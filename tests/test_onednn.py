@@ -4,6 +4,7 @@ and VJP, under vmap, in bf16 products, and the refresh that uses them."""
 import platform
 import sys
 from functools import partial
+from pathlib import Path
 
 import chex
 import flax.linen
@@ -17,6 +18,17 @@ from sgrl import learner, networks, onednn, subgoals
 # Where the Makefile builds it (Linux x86-64 with g++), the library must be there:
 # a broken build fails here instead of silently running XLA's convolutions.
 BUILDS_HERE = sys.platform == "linux" and platform.machine() == "x86_64"
+
+
+def _multiplies_in_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic. oneDNN's fpmath_mode::bf16 is a hint: with
+    AVX512-BF16 or AMX it multiplies in bf16, without them it computes in f32."""
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
+BF16 = _multiplies_in_bf16()
 pytestmark = pytest.mark.skipif(not BUILDS_HERE and not onednn.available(),
                                 reason="oneDNN convolutions are built on Linux x86-64 only")
 
@@ -47,13 +59,16 @@ def test_conv_and_its_vjp_equal_lax(side, c, f, k):
     chex.assert_trees_all_close(vjp(dy), vjp_ref(dy), rtol=1e-4, atol=1e-3)
 
 
-def test_bf16_products_are_close_to_fp32_but_not_equal():
+def test_bf16_products_are_close_to_fp32_and_differ_where_the_cpu_has_bf16():
     x = jax.random.normal(jax.random.key(3), (4, 19, 19, 32))
     kernel = jax.random.normal(jax.random.key(4), (3, 3, 32, 32)) * 0.2
     ref = lax_conv(x, kernel)
     y = jax.jit(networks.dnn_conv_bf16)(x, kernel)
     err = float(jnp.max(jnp.abs(y - ref)) / jnp.max(jnp.abs(ref)))
-    assert 1e-5 < err < 1e-2  # bf16 products (8-bit mantissa), f32 accumulation
+    if BF16:
+        assert 1e-5 < err < 1e-2  # bf16 products (8-bit mantissa), f32 accumulation
+    else:
+        assert err < 1e-5  # the hint falls back to f32 products
     grads = jax.jit(jax.grad(lambda x, k: jnp.sum(networks.dnn_conv_bf16(x, k) ** 2),
                              (0, 1)))(x, kernel)
     ref_grads = jax.grad(lambda x, k: jnp.sum(lax_conv(x, k) ** 2), (0, 1))(x, kernel)
@@ -97,7 +112,7 @@ def test_bf16_refresh_is_close_to_the_fp32_refresh_and_keeps_the_top_k():
     bf16 = jax.jit(learner.make_refresh(cfg, chunk_size=16))(params, mem).cache
     ref = jax.jit(learner.make_refresh(fp32, chunk_size=16))(params, mem).cache
     rel = float(jnp.max(jnp.abs(bf16 - ref)) / jnp.max(jnp.abs(ref)))
-    assert 0 < rel < 2e-2
+    assert 0 < rel < 2e-2 if BF16 else rel < 1e-5
 
 
 def flax_pool_bias_relu(y, bias):
