@@ -23,10 +23,10 @@ RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
 .PHONY: install test test-fast bench exp expert paper report study study-report lint clean
 
-# sgrl's native kernels for the encoder, oneDNN's convolutions and the pools
-# (sgrl/onednn.py); where they cannot be built (no g++, not Linux x86-64) the build
-# says why and sgrl uses XLA's convolutions and pools.
-NATIVE := sgrl/_native/libsgrl_onednn.so
+# sgrl's native kernels: oneDNN's convolutions, the pools and the top-k
+# (sgrl/kernels/native.py); where they cannot be built (no g++, not Linux x86-64) the
+# build says why and sgrl runs on XLA's formulations (sgrl.kernels.backend("auto")).
+NATIVE := sgrl/kernels/_native/libsgrl_kernels.so
 
 install: $(STAMP) $(NATIVE)
 
@@ -36,8 +36,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
-$(NATIVE): $(wildcard sgrl/_native/*.cc sgrl/_native/*.h) $(STAMP)
-	$(PY) -m sgrl.onednn build --optional
+$(NATIVE): $(wildcard sgrl/kernels/_native/*.cc sgrl/kernels/_native/*.h) $(STAMP)
+	$(PY) -m sgrl.kernels.native build --optional
 
 test: $(STAMP) $(NATIVE)
 	$(RUNPY) -m pytest -q -ra $(ARGS)

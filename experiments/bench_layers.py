@@ -6,17 +6,17 @@ input gradient) under
 
 * XLA's convolutions with sgrl's update options (Eigen), the first layer both plain
   and on the space-to-depth grid (``impl="seed"`` uses the s2d form);
-* oneDNN through XLA's FFI (``sgrl.onednn``, ``impl="onednn"``), fp32 and with bf16
+* oneDNN through XLA's FFI (``sgrl.kernels.native``, ``impl="onednn"``), fp32 and with bf16
   products (``conv_math="bf16"``, which the refresh uses on the layers where it wins).
 
 Each XLA cell includes the transposes XLA adds around its convolution. Then each
 layer's pool, ReLU(max_pool 3×3/2(y) + b), undifferentiated and with its VJP, under
 flax (``nn.max_pool``), XLA with sgrl's custom VJP (``pool_bias_relu``) and sgrl's
 native kernels (``dnn_pool_bias_relu``: ``sgrl_pool_infer`` undifferentiated). The
-choices in ``sgrl.networks`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
+choices in ``sgrl.kernels.convs`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
 past the first layer, the native pool where it is built) come from these tables
 (docs/method.md). Last, the first block (conv, bias, ReLU, pool) unfused and fused
-(``networks.dnn_conv1_pool``).
+(``convs.dnn_conv1_pool``).
 
     python -m experiments.bench_layers
 """
@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import learner, networks, onednn
+from sgrl import learner
+from sgrl.kernels import convs, native
 
 B = 64
 LAYERS = (("conv0 5×5×1→32, 80×80", 80, 1, 32, 5), ("conv1 3×3×32→32, 39×39", 39, 32, 32, 3),
@@ -48,7 +49,7 @@ def median_ms(f, *args, reps: int = 9) -> float:
 
 
 def s2d_conv(x, k):
-    return networks._lax_conv(networks.space_to_depth(x), networks.s2d_kernel(k))
+    return convs._lax_conv(convs.space_to_depth(x), convs.s2d_kernel(k))
 
 
 def parts(conv):
@@ -59,12 +60,12 @@ def parts(conv):
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    impls = [("XLA (Eigen)", networks._lax_conv)]
-    if onednn.available():
-        impls += [("oneDNN fp32", networks.dnn_conv), ("oneDNN bf16 products",
-                                                        networks.dnn_conv_bf16)]
+    impls = [("XLA (Eigen)", convs._lax_conv)]
+    if native.available():
+        impls += [("oneDNN fp32", convs.dnn_conv), ("oneDNN bf16 products",
+                                                        convs.dnn_conv_bf16)]
     else:
-        print("(oneDNN convolutions not built: python -m sgrl.onednn build)")
+        print("(oneDNN convolutions not built: python -m sgrl.kernels.native build)")
     opts = learner.compiler_options("update")
     print("| layer, batch 64 | formulation | forward (ms) | input grad (ms) | weight grad (ms) |")
     print("|---|---|---|---|---|")
@@ -91,17 +92,17 @@ def main() -> None:
 
 def first_block(rng, opts) -> None:
     """The first block, ReLU(pool(conv(x)) + b), unfused (oneDNN's conv, then the native
-    pool) and fused (``networks.dnn_conv1_pool``), interleaved over 3 rounds:
+    pool) and fused (``convs.dnn_conv1_pool``), interleaved over 3 rounds:
     undifferentiated, and forward + VJP for the kernel and bias (what the update needs)."""
-    if not onednn.available():
+    if not native.available():
         return
     x = jnp.asarray(rng.random((B, 80, 80, 1), np.float32))
     kernel = jnp.asarray(rng.standard_normal((5, 5, 1, 32), np.float32) * 0.2)
     bias = jnp.asarray(rng.standard_normal(32, np.float32) * 0.1)
     g = jnp.asarray(rng.standard_normal((B, 39, 39, 32), np.float32))
     blocks = {"oneDNN conv + native pool":
-              lambda x, k, b: networks.dnn_pool_bias_relu(networks.dnn_conv(x, k), b),
-              "fused (sgrl_conv1_pool_*)": networks.dnn_conv1_pool}
+              lambda x, k, b: convs.dnn_pool_bias_relu(convs.dnn_conv(x, k), b),
+              "fused (sgrl_conv1_pool_*)": convs.dnn_conv1_pool}
     fns = {}
     for label, block in blocks.items():
         vjp = lambda x, k, b, g, f=block: jax.vjp(lambda k, b: f(x, k, b), k, b)[1](g)  # noqa: E731
@@ -122,15 +123,15 @@ def flax_pool(y, bias):
 
 
 def pools(rng, opts) -> None:
-    impls = [("flax nn.max_pool", flax_pool), ("XLA, custom VJP", networks.pool_bias_relu)]
-    if onednn.available():
-        impls.append(("native (sgrl.onednn)", networks.dnn_pool_bias_relu))
+    impls = [("flax nn.max_pool", flax_pool), ("XLA, custom VJP", convs.pool_bias_relu)]
+    if native.available():
+        impls.append(("native (sgrl.kernels.native)", convs.dnn_pool_bias_relu))
     print("\n| pool input, batch 64 | formulation | forward (ms) | forward + VJP (ms) |")
     print("|---|---|---|---|")
     for name, side, _, f, _ in LAYERS:
         y = jnp.asarray(rng.standard_normal((B, side, side, f), np.float32))
         bias = jnp.asarray(rng.standard_normal(f, np.float32) * 0.1)
-        g = jnp.asarray(rng.standard_normal(onednn.pool_shape(y.shape), np.float32))
+        g = jnp.asarray(rng.standard_normal(native.pool_shape(y.shape), np.float32))
         for label, pool in impls:
             vjp = lambda y, b, g, pool=pool: jax.vjp(pool, y, b)[1](g)  # noqa: E731
             cells = [median_ms(jax.jit(pool, compiler_options=opts), y, bias),

@@ -9,7 +9,6 @@ on a noisy shared CPU.
     python -m experiments.bench_learner --no-grid --allocators  # skip the option grid
 """
 
-import dataclasses
 import json
 import os
 import resource
@@ -23,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import allocator, learner, onednn, subgoals
+from sgrl import allocator, kernels, learner, subgoals
+from sgrl.kernels import native
 
 B, N_PAIRS, SHAPE, N_STEP, A = 64, 10_000, (80, 80, 1), 5, 4
 REPS = 5
@@ -158,7 +158,7 @@ def act_latency(cfg, options, rng, memory) -> float:
 def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> dict[str, float]:
     """Seconds of the scores and their top-k for ``queries`` queries over n keys, by
     method: exact lax.top_k, lax.approx_max_k, and (built) sgrl's native exact top-k,
-    the one ``subgoals.top_k_pairs`` uses."""
+    the one ``kernels.native_top_k`` uses."""
     q = jax.random.normal(jax.random.key(4), (queries, dim))
     keys = jax.random.normal(jax.random.key(5), (n, dim))
     mask = jnp.ones(n, bool)
@@ -166,9 +166,9 @@ def top_k_times(n: int, k: int = 5, queries: int = 64, dim: int = 16) -> dict[st
     fns = {"lax.top_k": lambda *a: jax.lax.top_k(scores(*a), k),
            "lax.approx_max_k": lambda *a: jax.lax.approx_max_k(scores(*a), k,
                                                                recall_target=0.95)}
-    if onednn.available():  # (its own scores: the masking is inside)
-        fns["sgrl native (onednn.dot_top_k)"] = jax.vmap(
-            lambda q, keys, mask: onednn.dot_top_k(q, keys, mask, k), (0, None, None))
+    if native.available():  # (its own scores: the masking is inside)
+        fns["sgrl native (native.dot_top_k)"] = jax.vmap(
+            lambda q, keys, mask: native.dot_top_k(q, keys, mask, k), (0, None, None))
     return {name: timeit(jax.jit(f), q, keys, mask, reps=20) for name, f in fns.items()}
 
 
@@ -183,19 +183,26 @@ OPTIONS = {
 IMPLS = ("conv", "lax+custom", "seed", "patches", "onednn")
 
 
+def lcfg(agent: str, kernels_name: str = "auto", **backend) -> learner.LearnerConfig:
+    """A learner config of this benchmark's A actions on ``kernels.backend(kernels_name,
+    **backend)``."""
+    return learner.LearnerConfig(agent=agent, num_actions=A,
+                                 backend=kernels.backend(kernels_name, **backend))
+
+
 def row(name: str, value: float, unit: str, note: str = "") -> None:
     print(f"| {name:<52} | {value:>10.3f} | {unit:<14} | {note}", flush=True)
 
 
 def bench_update_grid(rng, memory):
     """dqn updates/s for encoder formulations × XLA option sets, all interleaved."""
-    impls = [i for i in IMPLS if i != "onednn" or onednn.available()]
+    impls = [i for i in IMPLS if i != "onednn" or native.available()]
     configs = [(impl, opt) for impl in impls for opt in ("default", "eigen-conv")]
     configs += [("seed", opt) for opt in ("no-ynn", "eigen-conv+fast-math",
                                           "eigen-conv+vec512")]
     steps = {}
     for impl, opt in configs:
-        cfg = learner.LearnerConfig(agent="dqn", num_actions=A, encoder_impl=impl)
+        cfg = lcfg("dqn", encoder=impl)
         steps[impl, opt] = update_step(cfg, OPTIONS[opt], rng, memory)
     table = interleaved(steps)
     for (impl, opt), t in table.items():
@@ -206,21 +213,17 @@ def bench_update_grid(rng, memory):
 def bench_defaults(rng, memory, peak):
     """The configuration sgrl uses: updates/s, FLOP/s, act, refresh; returns key times."""
     opts = learner.compiler_options("update")
-    dqn = learner.LearnerConfig(agent="dqn", num_actions=A)
-    ours = learner.LearnerConfig(agent="ours", num_actions=A)
-    xla = {"encoder_impl": "seed", "num_actions": A}
+    dqn, ours = lcfg("dqn"), lcfg("ours")
     # Two groups, each interleaved: a training process runs one formulation, and timed
     # in the same rounds as XLA's (Eigen) programs the oneDNN ones ran up to 25% slower
     # (before commit da49324: the dqn update at 13.1 updates/s there, 16.1–17.1 in the
     # seed rows).
     times = interleaved({"dqn": update_step(dqn, opts, rng, memory),
                          "ours": update_step(ours, opts, rng, memory)})
-    times |= interleaved({"dqn xla": update_step(learner.LearnerConfig(agent="dqn", **xla),
-                                                 opts, rng, memory),
-                          "ours xla": update_step(learner.LearnerConfig(agent="ours", **xla),
-                                                  opts, rng, memory)})
+    times |= interleaved({"dqn xla": update_step(lcfg("dqn", "seed"), opts, rng, memory),
+                          "ours xla": update_step(lcfg("ours", "seed"), opts, rng, memory)})
     t_dqn, t_ours = times["dqn"], times["ours"]
-    impl = learner.encoder(dqn).impl
+    impl = dqn.backend.name.split(":")[0]
     row("dqn update (sgrl default)", 1 / t_dqn, "updates/s",
         f"encoder={impl}, xla=learner.compiler_options('update')")
     row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s", f"encoder={impl}")
@@ -232,25 +235,22 @@ def bench_defaults(rng, memory, peak):
     row("dqn update FLOPs (from layer shapes)", flops / 1e9, "GFLOP")
     row("dqn update achieved", achieved / 1e9, "GFLOP/s", f"{achieved / peak:.1%} of peak")
     for agent in ("ours", "dqn"):
-        cfg = learner.LearnerConfig(agent=agent, num_actions=A)
         for act_impl, opt in (("seed", "act"), ("seed", "update"), ("onednn", "update"),
                               ("patches", "act"), ("conv", "act")):
-            if act_impl == "onednn" and not onednn.available():
+            if act_impl == "onednn" and not native.available():
                 continue
-            cfg = learner.LearnerConfig(agent=agent, num_actions=A, act_impl=act_impl)
+            cfg = lcfg(agent, act=act_impl)
             t = act_latency(cfg, learner.compiler_options(opt), rng, memory)
             row(f"act batch-1 {agent}, encoder={act_impl}, xla={opt} options", t * 1e3, "ms")
     params = jax.jit(partial(learner.init, cfg=ours))(jax.random.key(3)).params
     chunk, ropts = learner.REFRESH_CHUNK, learner.compiler_options("refresh")
     variants = {  # name: (config, chunk, XLA options)
-        f"sgrl default: encoder={impl}, {learner.refresh_math(ours)} products":
-            (ours, chunk, ropts),
-        "encoder=seed (XLA), chunk 256": (learner.LearnerConfig(agent="ours", **xla), 256, ropts),
-        "encoder=seed (XLA), chunk 256, YNN": (learner.LearnerConfig(agent="ours", **xla), 256,
-                                               None)}
-    if impl == "onednn":
+        f"sgrl default ({ours.backend.name})": (ours, chunk, ropts),
+        "encoder=seed (XLA), chunk 256": (lcfg("ours", "seed"), 256, ropts),
+        "encoder=seed (XLA), chunk 256, YNN": (lcfg("ours", "seed"), 256, None)}
+    if impl == "native":
         variants[f"encoder=onednn, fp32 products, chunk {chunk}"] = (
-            dataclasses.replace(ours, refresh_math="fp32"), chunk, ropts)
+            lcfg("ours", refresh_math="fp32"), chunk, ropts)
         variants["encoder=onednn, bf16 products, chunk 512"] = (ours, 512, ropts)
     fns = {name: partial(jax.jit(learner.make_refresh(cfg, c), compiler_options=o), params,
                          memory) for name, (cfg, c, o) in variants.items()}
@@ -283,15 +283,15 @@ SEED_VARIANTS = (  # (label, LearnerConfig overrides, seed counts)
     ("dqn, seed_vmap=loop", {"seed_vmap": "loop"}, (5,)),
     # Why "auto" keeps "loop" on XLA's convolutions: in a loop body they lose their fast
     # path (~50× slower; this row takes ~2 minutes).
-    ("dqn, seed_vmap=map, encoder=seed", {"seed_vmap": "map", "encoder_impl": "seed"}, (2,)),
+    ("dqn, seed_vmap=map, encoder=seed", {"seed_vmap": "map", "encoder": "seed"}, (2,)),
     ("ours, seed_vmap=auto", {"agent": "ours"}, (5,)),
     ("ours, seed_vmap=batched", {"agent": "ours", "seed_vmap": "batched"}, (5,)),
-    ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched", "encoder_impl": "seed"},
+    ("dqn, seed_vmap=batched, encoder=seed", {"seed_vmap": "batched", "encoder": "seed"},
      (2, 5)),
     ("dqn, seed_vmap=batched, encoder=patches",
-     {"seed_vmap": "batched", "encoder_impl": "patches"}, (5,)),
+     {"seed_vmap": "batched", "encoder": "patches"}, (5,)),
     ("dqn, seed_vmap=batched, encoder=lax+custom",
-     {"seed_vmap": "batched", "encoder_impl": "lax+custom"}, (2,)),
+     {"seed_vmap": "batched", "encoder": "lax+custom"}, (2,)),
 )
 
 
@@ -305,8 +305,9 @@ def bench_seeds(rng, memory):
     opts = learner.compiler_options("update")
     out = {}
     for label, over, seeds in SEED_VARIANTS:
-        cfg = learner.LearnerConfig(**{"agent": "dqn", "num_actions": A, **over})
-        label = label.replace("auto", f"auto ({learner.seed_vmap(cfg)})")
+        over = dict(over)
+        cfg = lcfg(over.pop("agent", "dqn"), **over)
+        label = label.replace("auto", f"auto ({cfg.backend.seed_vmap})")
         for s in seeds:
             times = interleaved({"vmap": update_step(cfg, opts, rng, memory, seeds=s),
                                  "turn": in_turn_step(cfg, opts, rng, memory, s)})
@@ -317,13 +318,11 @@ def bench_seeds(rng, memory):
             if not over:
                 out[s] = (t_vmap, t_turn)
     # On XLA's convolutions and pools: the cost analysis cannot see into FFI calls.
-    xla = {"agent": "dqn", "num_actions": A, "encoder_impl": "seed"}
-    one, temp_one, secs = bytes_per_seed_update(learner.LearnerConfig(**xla), opts, rng,
-                                                memory, 0)
+    one, temp_one, secs = bytes_per_seed_update(lcfg("dqn", "seed"), opts, rng, memory, 0)
     row("dqn update, encoder=seed, bytes accessed per seed: 1 seed", one / 1e9, "GB",
         f"XLA cost analysis; temp {temp_one / 2**20:.0f} MiB; compiled in {secs:.1f} s")
     for mode in ("loop", "batched"):
-        cfg = learner.LearnerConfig(**xla, seed_vmap=mode)
+        cfg = lcfg("dqn", "seed", seed_vmap=mode)
         five, temp_five, secs = bytes_per_seed_update(cfg, opts, rng, memory, 5)
         row(f"dqn update, encoder=seed, bytes per seed: 5 vmapped, seed_vmap={mode}", five / 1e9,
             "GB", f"{five / one:.2f} × one seed; temp {temp_five / 2**20:.0f} MiB per seed; "
@@ -334,7 +333,7 @@ def bench_seeds(rng, memory):
 def _allocator_child() -> None:
     """One process's dqn update times and minor page faults per update, as JSON."""
     rng = np.random.default_rng(0)
-    cfg = learner.LearnerConfig(agent="dqn", num_actions=A)
+    cfg = lcfg("dqn")
     step = update_step(cfg, learner.compiler_options("update"), rng, make_memory(rng, cfg))
     for _ in range(3):
         jax.block_until_ready(step())
@@ -408,8 +407,7 @@ def main(argv: list[str] | None = None) -> None:
             row(f"top-5 of N={n}, 64 queries × 16: {name}", t * 1e3, "ms")
     seeds = bench_seeds(rng, memory)
     t_vmap5, t_turn5 = seeds[5]
-    flop_ratio = (update_flops(learner.LearnerConfig(agent="ours", num_actions=A))
-                  / update_flops(learner.LearnerConfig(agent="dqn", num_actions=A)))
+    flop_ratio = update_flops(lcfg("ours")) / update_flops(lcfg("dqn"))
     print("\ntargets (ratios from this run):")
     for name, ok, value in [
         (f"ours update ≤ 1.25 × dqn update (their FLOP ratio: {flop_ratio:.3f})",

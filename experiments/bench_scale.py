@@ -64,11 +64,11 @@ def overhead(S: int = 2) -> None:
     import numpy as np
 
     from experiments.bench_learner import interleaved, make_batch, make_memory
+    from sgrl import kernels, parallel, subgoals
     from sgrl import learner as L
-    from sgrl import parallel, subgoals
     from sgrl.train import Learner, _finite_or_unchanged
 
-    cfg = L.LearnerConfig(agent="ours", num_actions=4)
+    cfg = L.LearnerConfig(agent="ours", num_actions=4, backend=kernels.backend())
     rng = np.random.default_rng(0)
     memory = subgoals.broadcast_seeds(make_memory(rng, cfg), S)
     axes = subgoals.seed_axes(memory)

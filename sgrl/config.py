@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from sgrl.kernels import BACKENDS
 from sgrl.learner import GUIDANCE_SCALES, GUIDANCE_SPACES, SUBGOALS, TPG_RETURNS, Method
 from sgrl.subgoals import SIMILARITIES
 
@@ -120,6 +121,11 @@ class Config(Method):
     "Scale-out"). Several processes (jax.distributed) always use all devices."""
     nan_policy: str = "stop"
     """What a non-finite loss or parameter does: `stop` the run, or `skip` the update."""
+    kernels: str = "auto"
+    """How the learner's functions are computed (`sgrl.kernels.BACKENDS`): `native`
+    (sgrl's C++ kernels), `seed` (XLA's convolutions once per seed), `xla` (the reference)
+    or `auto` (native where built, else seed). The same method in each; the run log names
+    the one it ran."""
     plot: bool = True
     """Refresh curves.png at each epoch's end."""
 
@@ -229,6 +235,7 @@ def _check(cfg: Config) -> None:
         (cfg.keep_checkpoints >= 2, "keep_checkpoints",
          "must be >= 2 (a corrupted latest checkpoint falls back to the one before)"),
         (cfg.nan_policy in ("stop", "skip"), "nan_policy", "must be 'stop' or 'skip'"),
+        (cfg.kernels in BACKENDS, "kernels", f"must be one of {BACKENDS}"),
         (cfg.engine_timeout > 0, "engine_timeout", "must be > 0 seconds"),
     ]
     bad = [f"--{name.replace('_', '-')} {why}" for ok, name, why in rules if not ok]

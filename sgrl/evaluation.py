@@ -7,7 +7,7 @@ Used by the paper's tables (`experiments/paper.py`, `experiments/report.py`):
 * Table 2: the best `ours` model with 100%, 50% and 10% of its expert pairs kept at
   test time (`dropout_mask`, a mask over the pairs: same shapes, no recompilation),
   and the self-taught policy μ(a|s), which acts without any memory
-  (`Evaluator(..., memory_free=True)`).
+  (`Evaluator.run(params, None, ...)`).
 
 Every seed acts through one jitted, seed-vmapped `act`; the host steps one
 `EnvGroup` environment per seed in lockstep. Test episodes are seeded by
@@ -74,27 +74,6 @@ def dropout_mask(mask: np.ndarray, seeds: list[int], keep: float) -> np.ndarray:
     return out
 
 
-def make_act_all(lcfg: L.LearnerConfig, memory_free: bool = False) -> Callable:
-    """The seed-vmapped act, pure and un-jitted.
-
-    Returns:
-      `act_all(params, memory, obs u8[S,h,w,1], seeds i32[S], counter i32[],
-      epsilon f32[]) -> (actions i32[S], aux)`; with `memory_free` the memory
-      argument is ignored (pass None) and `lcfg.agent` must not need one. The
-      acting key of seed s at step t is fold_in(fold_in(key(s), seeding.TEST_ACT_TAG), t), made
-      inside jit, so no key is passed in twice.
-    """
-    act = L.make_act(lcfg)
-    axes = None if memory_free else subgoals.seed_axes(None)
-
-    def act_all(params, memory, obs, seeds, counter, epsilon):
-        keys = jax.vmap(lambda s: jax.random.fold_in(
-            jax.random.fold_in(jax.random.key(s), seeding.TEST_ACT_TAG), counter))(seeds)
-        return jax.vmap(act, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys, epsilon)
-
-    return act_all
-
-
 def summarize(returns: np.ndarray) -> dict[str, Any]:
     """Per-seed means and their mean ± standard error over seeds.
 
@@ -153,19 +132,20 @@ class Evaluator:
       lcfg: the learner config of the params to evaluate (agent "lfd" for μ).
       env_fn: builds one environment.
       seeds: the S run seeds (episode seeds and acting keys derive from them).
-      memory_free: the policy takes no memory (self-taught μ).
-      act_fn: the pure `act_all` to jit (default `make_act_all`); tests pass it
-        wrapped in `chex.assert_max_traces`.
+      act_fn: the pure acting function to jit (default `learner.make_act_seeds`); tests
+        pass it wrapped in `chex.assert_max_traces`.
+
+    The acting key of seed s at test step t is fold_in(fold_in(key(s), TEST_ACT_TAG), t).
     """
 
     def __init__(self, lcfg: L.LearnerConfig, env_fn, seeds: list[int], *,
-                 memory_free: bool = False, act_fn: Callable | None = None):
+                 act_fn: Callable | None = None):
         self.seeds = [int(s) for s in seeds]
-        self.memory_free = memory_free
-        act_fn = act_fn or make_act_all(lcfg, memory_free)
-        self.act = jax.jit(act_fn, compiler_options=L.compiler_options("act"))
+        self.act = jax.jit(act_fn or L.make_act_seeds(lcfg),
+                           compiler_options=L.compiler_options("act"))
         self.envs = EnvGroup(env_fn, self.seeds, seeding.TEST_EPISODES)
-        self.seed_array = np.asarray(self.seeds, np.int32)
+        self.base_keys = jax.vmap(lambda s: jax.random.fold_in(
+            jax.random.key(s), seeding.TEST_ACT_TAG))(np.asarray(self.seeds, np.int32))
 
     def run(self, params, memory: subgoals.Memory | None, episodes: int,
             epsilon: float = EVAL_EPSILON) -> np.ndarray:
@@ -181,8 +161,8 @@ class Evaluator:
           f64[S, E], each episode's return, in episode-seed order.
         """
         plan = [episode_seeds(s, episodes) for s in self.seeds]
-        act = lambda obs, step: np.asarray(  # noqa: E731
-            self.act(params, memory, obs, self.seed_array, step, epsilon)[0])
+        act = lambda obs, step: np.asarray(  # noqa: E731  (one environment per seed)
+            self.act(params, memory, obs[:, None], self.base_keys, step, epsilon)[0][:, 0])
         return np.asarray(play_episodes(self.envs, plan, act), np.float64).reshape(-1, episodes)
 
     def close(self) -> None:

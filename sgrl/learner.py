@@ -9,6 +9,10 @@ Seeds are a vmap away (every leaf of ``TrainState`` gets a leading ``[S]``)::
 ``compiler_options(kind)`` carries the XLA CPU settings measured by ``make bench``
 (per jit, so nothing global or environment-based is needed).
 
+How each function is computed (the encoder's convolutions and pools, the top-k, the
+seed vmap) is ``cfg.backend``, a ``Backend``: XLA's reference formulations by default,
+the fast ones from ``sgrl.kernels.backend()``, which this module never imports.
+
 ``cfg`` is static and hashable; everything that may differ between seeds (learning
 rate, γ, β, the target period, the TPG weight) is traced state: the learning rate
 lives in ``opt_state.hyperparams`` (``optax.inject_hyperparams``), the rest in
@@ -130,6 +134,47 @@ class Method:
     """Huber δ of the TD loss; None gives the squared loss."""
 
 
+SEED_VMAPS = ("map", "loop", "batched")
+
+
+@dataclasses.dataclass(frozen=True)
+class Backend:
+    """How the learner's functions are computed: the same method, other formulations.
+
+    Chosen once by the caller (the trainer: ``sgrl.kernels.backend``) and held, hashable,
+    in ``LearnerConfig.backend``. The defaults are XLA's reference formulations; the
+    method modules never import the fast paths, they receive them here.
+
+    Attributes:
+      update_block, act_block, refresh_block: the encoder's conv → pool block
+        (``networks.Block``) in ``update``, in ``act`` (batch 1) and in the memory
+        refresh (a large batch).
+      top_k: the extractor's exact top-k (``subgoals.TopK``).
+      seed_vmap: how ``jax.vmap(update)`` runs (``SEED_VMAPS``): "batched" (vmap traced
+        through the update), "loop" (the whole update once per seed, unrolled in one
+        program) or "map" (once per seed as one ``lax.map`` body: buffers reused across
+        seeds). "loop" and "map" need ``per_seed``.
+      per_seed: ``per_seed(f, sequential=...)``, a wrapper under which ``jax.vmap`` runs
+        ``f`` once per index (``sgrl.kernels.convs.per_seed``); None with "batched".
+      name: what the choice was, for config records and logs.
+    """
+
+    update_block: networks.Block = networks.conv_pool_block
+    act_block: networks.Block = networks.conv_pool_block
+    refresh_block: networks.Block = networks.conv_pool_block
+    top_k: subgoals.TopK = subgoals.top_k_pairs
+    seed_vmap: str = "batched"
+    per_seed: Any = None
+    name: str = "xla"
+
+    def __post_init__(self):
+        if self.seed_vmap not in SEED_VMAPS:
+            raise ValueError(f"seed_vmap must be one of {SEED_VMAPS}, not {self.seed_vmap!r}")
+        if self.seed_vmap != "batched" and self.per_seed is None:
+            raise ValueError(f"seed_vmap={self.seed_vmap!r} needs a per_seed wrapper "
+                             "(sgrl.kernels.convs.per_seed; sgrl.kernels.backend passes it)")
+
+
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig(Method):
     """Static settings of the learner (hashable: safe to close over in jit): the method's
@@ -146,29 +191,9 @@ class LearnerConfig(Method):
     """The target network copies the online one every this many updates."""
     eps: float = subgoals.EPS
     """Norms below this count as zero (g = 0, cos = 0)."""
-    encoder_impl: str = "auto"
-    """Encoder formulation in update (see ``sgrl.networks.Encoder``): "auto" ("onednn"
-    where ``sgrl.onednn.available()``, else "seed"), "onednn" (oneDNN convolutions
-    through XLA's FFI), "seed" (one XLA convolution per seed under vmap), "patches"
-    (im2col matmuls) or "conv" (reference)."""
-    act_impl: str = "seed"
-    """Encoder formulation in act (batch 1: XLA's default YNN convolutions beat
-    oneDNN's there). The memory refresh, a large batch, uses ``encoder_impl``."""
-    refresh_math: str = "auto"
-    """Products of the memory refresh's convolutions: "fp32", "bf16" (oneDNN only:
-    bf16 products, f32 accumulation, ~3e-3 relative error in φ) or "auto" (bf16 where
-    the refresh runs on oneDNN). The cache is a snapshot that is already stale between
-    refreshes; bf16 makes the refresh fit the 20-update budget (docs/method.md). bf16
-    is oneDNN's hint: a CPU without AVX512-BF16 or AMX computes the same call in f32."""
-    seed_vmap: str = "auto"
-    """How ``jax.vmap(update)`` runs: "map" (the whole update once per seed, one
-    ``lax.map`` body: buffers reused across seeds), "loop" (the same, unrolled in one
-    program: ``networks.per_seed``), "batched" (vmap traced through the update,
-    convolutions per seed as ``encoder_impl`` says) or "auto" ("map" on the native
-    kernels, "loop" on XLA's convolutions, which run ~50× slower inside a loop
-    body). Same numbers; "loop" moves 2.4× fewer bytes per seed than "batched" on
-    CPU, and "map" needs one seed's temporary buffers for any S and ran 5 dqn seeds
-    0–11% faster than "loop" (docs/method.md)."""
+    backend: Backend = Backend()
+    """How the functions are computed, not what they compute (``Backend``; default
+    XLA's reference formulations). ``sgrl.kernels.backend`` builds the fast ones."""
 
 
 class Batch(NamedTuple):
@@ -199,34 +224,12 @@ class TrainState:
     hparams: dict  # traced per-seed scalars: gamma, beta, target_period, tpg_weight
 
 
-def encoder(cfg: LearnerConfig, impl: str | None = None, conv_math: str = "fp32") -> Encoder:
-    """The φ module of ``cfg`` (``impl`` overrides ``cfg.encoder_impl``; "auto" resolved)."""
-    return Encoder(hidden=cfg.hidden, impl=networks.resolve_impl(impl or cfg.encoder_impl),
-                   conv_math=conv_math)
-
-
-def _native(cfg: LearnerConfig) -> bool:
-    """Whether the update's encoder runs sgrl's native kernels (what "auto" choices ask)."""
-    return networks.resolve_impl(cfg.encoder_impl) == "onednn"
-
-
-def refresh_math(cfg: LearnerConfig) -> str:
-    """``cfg.refresh_math`` with "auto" resolved: bf16 where the refresh runs on oneDNN."""
-    if cfg.refresh_math != "auto":
-        return cfg.refresh_math
-    return "bf16" if _native(cfg) else "fp32"
-
-
-SEED_VMAPS = ("auto", "map", "loop", "batched")
-
-
-def seed_vmap(cfg: LearnerConfig) -> str:
-    """``cfg.seed_vmap`` with "auto" resolved: "map" on the native kernels, else "loop"."""
-    if cfg.seed_vmap not in SEED_VMAPS:
-        raise ValueError(f"seed_vmap must be one of {SEED_VMAPS}, not {cfg.seed_vmap!r}")
-    if cfg.seed_vmap != "auto":
-        return cfg.seed_vmap
-    return "map" if _native(cfg) else "loop"
+def encoder(cfg: LearnerConfig, part: str = "update") -> Encoder:
+    """The φ module of ``cfg`` as its backend computes it in ``part``: "update", "act" or
+    "refresh" (the same parameters and function in each)."""
+    blocks = {"update": cfg.backend.update_block, "act": cfg.backend.act_block,
+              "refresh": cfg.backend.refresh_block}
+    return Encoder(hidden=cfg.hidden, block=blocks[part])
 
 
 def _head(cfg: LearnerConfig):
@@ -308,7 +311,7 @@ def subgoal(cfg: LearnerConfig, extractor_params, phi: jax.Array, memory: Memory
     if cfg.subgoal != "extract":
         raise ValueError(f"subgoal must be one of {SUBGOALS}, got {cfg.subgoal!r}")
     return subgoals.extract(extractor_params, phi, memory, cfg.top_k, cfg.eps,
-                            cfg.similarity, obs)
+                            cfg.similarity, obs, cfg.backend.top_k)
 
 
 def _tpg_return(cfg: LearnerConfig, hp, batch: Batch, q_t, q_tpn):
@@ -463,10 +466,10 @@ def make_update(cfg: LearnerConfig):
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              step=step), metrics
 
-    mode = seed_vmap(cfg)
+    mode = cfg.backend.seed_vmap
     if mode == "batched":
         return update
-    return networks.per_seed(update, sequential=mode == "map")
+    return cfg.backend.per_seed(update, sequential=mode == "map")
 
 
 def make_act(cfg: LearnerConfig):
@@ -478,7 +481,7 @@ def make_act(cfg: LearnerConfig):
     and g, or the frame's principal components and ``pixel_subgoal``), so the actor
     can compute the guidance reward without another encoding.
     """
-    enc, head = encoder(cfg, cfg.act_impl), _head(cfg)
+    enc, head = encoder(cfg, "act"), _head(cfg)
     guide = _guide_space(cfg)
 
     def act(params, memory: Memory | None, obs: jax.Array, key: jax.Array, epsilon):
@@ -496,10 +499,35 @@ def make_act(cfg: LearnerConfig):
         aux = {"phi": phi, "g": g, "q": q, "guide_x": phi, "guide_g": g}
         if guide == "pixels" and cfg.agent == "ours":
             aux["guide_x"] = subgoals.pixel_query(memory, obs)
-            aux["guide_g"] = subgoals.pixel_subgoal(memory, obs, cfg.top_k, cfg.eps)
+            aux["guide_g"] = subgoals.pixel_subgoal(memory, obs, cfg.top_k, cfg.eps,
+                                                    cfg.backend.top_k)
         return action, aux
 
     return act
+
+
+def make_act_seeds(cfg: LearnerConfig):
+    """``make_act`` over S seeds of k environments each: the one acting function of
+    training, evaluation and self-teaching's tests.
+
+    Returns ``act_seeds(params [S], memory [S] or None, obs u8[S, k, h, w, 1], base_keys
+    [S], counter i32[], epsilon) -> (actions i32[S, k], aux with leading [S, k])``.
+    Environment j of seed s acts with ``fold_in(base_keys[s], counter + j)``: the key of
+    its step, made inside jit, so no key is passed in twice. A ``None`` memory (a policy
+    that needs none) is shared by every seed.
+    """
+    act = make_act(cfg)
+
+    def act_seeds(params, memory: Memory | None, obs, base_keys, counter, epsilon):
+        k = obs.shape[1]
+        keys = jax.vmap(lambda key: jax.vmap(lambda j: jax.random.fold_in(
+            key, counter + j))(jnp.arange(k)))(base_keys)  # [S, k]
+        axes = None if memory is None else subgoals.seed_axes(memory)
+        streams = jax.vmap(act, in_axes=(None, None, 0, 0, None))
+        return jax.vmap(streams, in_axes=(0, axes, 0, 0, None))(params, memory, obs, keys,
+                                                                 epsilon)
+
+    return act_seeds
 
 
 def _guide_space(cfg: LearnerConfig) -> str:
@@ -512,7 +540,7 @@ def _guide_space(cfg: LearnerConfig) -> str:
 def make_guide_state(cfg: LearnerConfig):
     """Returns ``guide_state(params, memory, obs u8[h,w,1]) -> x``, a state in the guidance
     reward's space (act's aux "guide_x"), for a final state that is never acted on."""
-    enc, guide = encoder(cfg, cfg.act_impl), _guide_space(cfg)
+    enc, guide = encoder(cfg, "act"), _guide_space(cfg)
 
     def guide_state(params, memory: Memory | None, obs: jax.Array) -> jax.Array:
         if guide == "pixels" and cfg.agent == "ours":
@@ -530,8 +558,8 @@ two interleaved probes (the first layer's 26 MB output stays in cache for its po
 
 def make_refresh(cfg: LearnerConfig, chunk_size: int = REFRESH_CHUNK):
     """Returns ``refresh(params, memory) -> memory`` re-encoding the cache with params' φ
-    (convolution products as ``refresh_math(cfg)`` says)."""
-    enc = encoder(cfg, cfg.encoder_impl, refresh_math(cfg))
+    (its encoder as ``cfg.backend.refresh_block`` computes it)."""
+    enc = encoder(cfg, "refresh")
     return partial(_refresh, enc=enc, chunk_size=chunk_size)
 
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import datasets, seeding, subgoals
+from sgrl import datasets, kernels, seeding, subgoals
 from sgrl import learner as L
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, ConfigError, learner_agent
@@ -31,8 +31,22 @@ class RunError(RuntimeError):
 LEARNER_FIELDS = (*(f.name for f in dataclasses.fields(L.Method)), "lr", "target_period")
 
 
+def kernels_backend(cfg: Config) -> L.Backend:
+    """The learner's backend that ``cfg.kernels`` resolves to on this machine.
+
+    Raises:
+      ConfigError: ``--kernels native`` where sgrl's native kernels are not built.
+    """
+    try:
+        return kernels.backend(cfg.kernels)
+    except ValueError as e:
+        raise ConfigError(f"--kernels {cfg.kernels}: {e}") from None
+
+
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
+    """The learner's config of a run, on the backend ``kernels_backend(cfg)``."""
     return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
+                           backend=kernels_backend(cfg),
                            **{name: getattr(cfg, name) for name in LEARNER_FIELDS})
 
 

@@ -83,7 +83,7 @@ def student_config(lcfg: L.LearnerConfig) -> L.LearnerConfig:
 def q_values(lcfg: L.LearnerConfig, params, memory: subgoals.Memory | None,
              obs: jax.Array) -> jax.Array:
     """Q(s, ·, g(s)) of one seed (ours) or Q(s, ·) (dqn): f32[B, A] for obs u8[B, h, w, 1]."""
-    phi = L.encoder(lcfg, lcfg.act_impl).apply(params["encoder"], obs)  # [B, H]
+    phi = L.encoder(lcfg, "act").apply(params["encoder"], obs)  # [B, H]
     if lcfg.agent == "ours":
         # g as the agent computes it (its similarity, its subgoal choice): L.subgoal.
         extract = jax.vmap(lambda p, o: L.subgoal(lcfg, params["extractor"], p, memory, o)[0])
@@ -126,9 +126,9 @@ def init_student(key: jax.Array, lcfg: L.LearnerConfig, teacher_params, init: st
     return {"encoder": enc, "policy": head}
 
 
-def _bc(lcfg: L.LearnerConfig, params, obs, actions, impl: str | None = None):
+def _bc(lcfg: L.LearnerConfig, params, obs, actions, part: str = "update"):
     logits = PolicyHead(lcfg.num_actions).apply(
-        params["policy"], L.encoder(lcfg, impl).apply(params["encoder"], obs))  # [B, A]
+        params["policy"], L.encoder(lcfg, part).apply(params["encoder"], obs))  # [B, A]
     return jnp.mean(jax.vmap(losses.bc_loss)(logits, actions)), logits
 
 
@@ -161,7 +161,7 @@ def make_agreement(lcfg: L.LearnerConfig, batch_size: int = 256):
     def agreement(params, states, labels):
         pred = jax.lax.map(
             lambda o: jnp.argmax(_bc(lcfg, params, o[None], jnp.zeros(1, jnp.int32),
-                                     lcfg.act_impl)[1][0]), states, batch_size=batch_size)
+                                     "act")[1][0]), states, batch_size=batch_size)
         return jnp.mean(pred == labels)
 
     return agreement
@@ -287,7 +287,7 @@ def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),
     params, info = train_student(seeds, trained.lcfg, teacher, states, labels, scfg, log)
     train_time = time.perf_counter() - start
     env_fn = envs.factory(trained.cfg.task, trained.cfg.profile, trained.cfg.timeout)
-    evaluator = E.Evaluator(student_config(trained.lcfg), env_fn, seeds, memory_free=True)
+    evaluator = E.Evaluator(student_config(trained.lcfg), env_fn, seeds)
     try:
         returns = evaluator.run(params, None, episodes, epsilon)
     finally:

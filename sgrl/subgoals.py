@@ -21,6 +21,7 @@ Either way the chosen pairs are weighted by the inner product, as the paper writ
 The cache is data: no gradient flows into the encoder through it.
 """
 
+from collections.abc import Callable
 from typing import Any
 
 import flax.struct
@@ -28,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import onednn
 from sgrl.networks import Encoder
 
 EPS = 1e-6
@@ -205,21 +205,19 @@ def top_k_masked(scores: jax.Array, mask: jax.Array, k: int):
 
 
 def top_k_pairs(keys: jax.Array, query: jax.Array, mask: jax.Array, k: int) -> jax.Array:
-    """The pairs i32[k] of the k largest scores ``keys @ query`` over ``mask``, exactly.
+    """The pairs i32[k] of the k largest scores ``keys @ query`` over ``mask``, exactly
+    (``top_k_masked`` on XLA's matmul).
 
-    With sgrl's native kernels built, ``onednn.dot_top_k`` computes the scores as it
-    selects (64 queries over N = 10,000: 0.35 ms, against 1.32 for XLA's matmul and
-    TopK; ``make bench ARGS=learner``'s top-k rows, results/bench.md);
-    else ``top_k_masked`` on XLA's matmul. The two agree except between scores within
-    rounding of each other (the sums run in another order). Unlike the convolutions,
-    the choice does not follow ``LearnerConfig.encoder_impl``: the native top-k is
-    the faster one under either encoder, and picks the same pairs. No gradient: the
-    caller recomputes the chosen scores.
+    This is the default ``TopK``; ``sgrl.kernels.native_top_k`` computes the scores as
+    it selects, faster on CPU, and picks the same pairs except between scores within
+    rounding of each other. No gradient: the caller recomputes the chosen scores.
     """
     keys, query = jax.lax.stop_gradient(keys), jax.lax.stop_gradient(query)
-    if onednn.available() and keys.dtype == query.dtype == jnp.float32 and k <= len(keys):
-        return onednn.dot_top_k(query, keys, mask.astype(bool), k)
     return top_k_masked(keys @ query, mask, k)[1]
+
+
+TopK = Callable[[jax.Array, jax.Array, jax.Array, int], jax.Array]
+"""``top_k(keys f32[N, K], query f32[K], mask bool[N], k) -> i32[k]``, as ``top_k_pairs``."""
 
 
 def search_keys(keys: jax.Array, query: jax.Array, similarity: str = "dot"):
@@ -246,7 +244,8 @@ def pixel_query(memory: Memory, obs: jax.Array) -> jax.Array:
 
 def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
             eps: float = EPS, similarity: str = "dot",
-            obs: jax.Array | None = None) -> tuple[jax.Array, dict]:
+            obs: jax.Array | None = None,
+            top_k: TopK = top_k_pairs) -> tuple[jax.Array, dict]:
     """The sub-goal g(s) of one state (vmap over states with ``in_axes=(None, 0, None)``).
 
     Args:
@@ -260,6 +259,7 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
         principal components (fixed: the choice does not move as φ learns or the cache
         is refreshed; the chosen pairs are still weighted by ⟨W^k φ(s), k_i⟩).
       obs: u8[h, w, c], the state's frame; needed by "pixels" only.
+      top_k: how the exact top-k is computed (``TopK``; the caller's backend).
 
     Returns:
       g f32[V] (unit norm or zero) and aux: "idx" i32[k] chosen pairs, "weights"
@@ -274,11 +274,11 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
         if obs is None or memory.pixel_keys.shape[-1] == 0:
             raise ValueError('similarity="pixels" needs the state\'s frame (obs) and a memory '
                              "built with make_memory(pixel_dim=P > 0)")
-        idx = top_k_pairs(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
-                          memory.mask, k)
+        idx = top_k(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
+                    memory.mask, k)
     else:
-        idx = top_k_pairs(*search_keys(keys(extractor_params, memory), query, similarity),
-                          memory.mask, k)
+        idx = top_k(*search_keys(keys(extractor_params, memory), query, similarity),
+                    memory.mask, k)
     valid = memory.mask[idx]  # a masked pick: fewer than k valid pairs
     top = jnp.where(valid, keys(extractor_params, memory, idx) @ query, -jnp.inf)
     # A masked pick has score −inf; give it the lowest finite logit, then weight 0, so
@@ -290,8 +290,8 @@ def extract(extractor_params: Any, phi: jax.Array, memory: Memory, k: int = 5,
     return g, {"idx": idx, "weights": weights, "scores": top, "g_norm": g_norm}
 
 
-def pixel_subgoal(memory: Memory, obs: jax.Array, k: int = 5,
-                  eps: float = EPS) -> jax.Array:
+def pixel_subgoal(memory: Memory, obs: jax.Array, k: int = 5, eps: float = EPS,
+                  top_k: TopK = top_k_pairs) -> jax.Array:
     """A fixed sub-goal of one state in the expert frames' principal components, f32[P].
 
     The mean of ŝ_i − ŝ'_i over the k expert pairs whose ŝ_i is closest to ``obs``
@@ -302,8 +302,8 @@ def pixel_subgoal(memory: Memory, obs: jax.Array, k: int = 5,
     """
     if memory.pixel_keys.shape[-1] == 0:
         raise ValueError("pixel_subgoal needs a memory built with make_memory(pixel_dim=P > 0)")
-    idx = top_k_pairs(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
-                      memory.mask, k)
+    idx = top_k(*search_keys(memory.pixel_keys, pixel_query(memory, obs), "l2"),
+                memory.mask, k)
     valid = memory.mask[idx].astype(jnp.float32)
     mean = valid @ memory.pixel_values[idx] / jnp.maximum(jnp.sum(valid), 1.0)
     return safe_normalize(mean, eps)[0]

@@ -36,7 +36,7 @@ from sgrl.config import Config, resolve
 from sgrl.evaluation import play_episodes
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.replay import Replay
-from sgrl.runs import RunError, learner_config, load_memory, make_refresh_seeds
+from sgrl.runs import RunError, kernels_backend, learner_config, load_memory, make_refresh_seeds
 
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
@@ -132,19 +132,10 @@ class Learner:
         update = jax.vmap(_finite_or_unchanged(L.make_update(lcfg)), in_axes=(0, 0, axes))
         self.update = jax.jit(mesh.shard_map(update, (0, 0, axes), 0), donate_argnums=0,
                               compiler_options=L.compiler_options("update"))
-        act = L.make_act(lcfg)
-
-        def act_all(params, memory, obs, base_keys, counter, epsilon):
-            # obs [S, k, ...]: k environments per seed. Stream j acts with the key of
-            # environment step `counter + j`, so one stream (k = 1) keys as it always did.
-            k = obs.shape[1]
-            keys = jax.vmap(lambda key: jax.vmap(lambda j: jax.random.fold_in(
-                key, counter + j))(jnp.arange(k)))(base_keys)  # [S, k]
-            act_streams = jax.vmap(act, in_axes=(None, None, 0, 0, None))
-            return jax.vmap(act_streams, in_axes=(0, axes, 0, 0, None))(params, memory, obs,
-                                                                          keys, epsilon)
-
-        self.act = jax.jit(mesh.shard_map(act_all, (0, axes, 0, 0, None, None), 0),
+        # obs [S, k, ...]: k environments per seed; stream j acts with the key of
+        # environment step `counter + j`.
+        self.act = jax.jit(mesh.shard_map(L.make_act_seeds(lcfg), (0, axes, 0, 0, None, None),
+                                          0),
                            compiler_options=L.compiler_options("act"))
         # A final state in the guidance reward's space (it is never acted on).
         guide_state = jax.vmap(jax.vmap(L.make_guide_state(lcfg), in_axes=(None, None, 0)),
@@ -206,6 +197,7 @@ class Run:
         self.mesh = mesh = parallel.SeedMesh(cfg.seeds, cfg.devices)
         self.all_seeds = [cfg.seed + i for i in range(cfg.seeds)]
         memory, expert_actions = load_memory(cfg, self.all_seeds)
+        kernels_backend(cfg)  # --kernels native where they are not built: refused here
         self.resume = _prepare_run_dir_once(cfg, mesh)
         self.run_dir = Path(cfg.run_dir)
         # This process's seeds: the host side (environments, replay, bookkeeping) holds
@@ -575,8 +567,8 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
               + (f" (resuming at step {run.t})" if run.t else ""))
         print(f"sgrl: replay {run.replay.bytes_per_seed() / 2**20:.1f} MiB per seed, expert "
               f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs, allocator "
-              f"{allocator.active()}, encoder "
-              f"{L.encoder(run.lcfg).impl} (refresh {L.refresh_math(run.lcfg)} products)")
+              f"{allocator.active()}, kernels "
+              f"{run.lcfg.backend.name}")
         handlers = _catch_stop_signals(run)
         start = time.perf_counter()
         epoch_start = start

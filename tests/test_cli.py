@@ -25,6 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
     (["smoke", "--envs-per-seed", "3", "--steps-per-epoch", "30"],
      "--replay-capacity must be a multiple of --envs-per-seed 3"),
     (["smoke", "--expert", "/nonexistent/x.npz"], "make expert TASK=basic"),
+    (["smoke", "--kernels", "fast"], "--kernels must be one of ('auto', 'native', 'seed', "
+     "'xla')"),
 ])
 def test_bad_input_exits_2_with_a_message_and_writes_nothing(argv, message, tmp_path, capsys):
     run = tmp_path / "run"
@@ -128,8 +130,7 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     for cls in (Config, learner.LearnerConfig):  # inherited, never redefined
         assert not method & set(vars(cls).get("__annotations__", {})), cls
     l_fields = {f.name for f in dataclasses.fields(learner.LearnerConfig)}
-    backend = {"agent", "num_actions", "eps", "encoder_impl", "act_impl", "refresh_math",
-               "seed_vmap"}
+    backend = {"agent", "num_actions", "eps", "backend"}
     assert l_fields - backend == set(LEARNER_FIELDS) == method | {"lr", "target_period"}
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,

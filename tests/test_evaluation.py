@@ -45,7 +45,7 @@ def test_dropout_evaluation_does_not_recompile():
     frames = rng.integers(0, 256, (41, 80, 80, 1), dtype=np.uint8)
     memory = subgoals.broadcast_seeds(
         subgoals.make_memory(frames, np.stack([np.arange(40), np.arange(1, 41)], 1)), S)
-    act = chex.assert_max_traces(E.make_act_all(lcfg), n=1)
+    act = chex.assert_max_traces(L.make_act_seeds(lcfg), n=1)
     evaluator = E.Evaluator(lcfg, lambda: envs.make("basic", "paper", timeout=40), [0, 1],
                             act_fn=act)
     try:

@@ -9,9 +9,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # docs/interfaces.md's layers as one order: a module imports only modules before it.
-ORDER = ("tasks", "seeding", "allocator", "reaper", "onednn", "checkpoint", "logs",
+# A package's __init__ is its own name ("kernels"), its modules are "kernels.native" etc.
+ORDER = ("tasks", "seeding", "allocator", "reaper", "checkpoint", "logs",
          "networks", "subgoals", "losses", "learner",
-         "config", "datasets", "envs", "scripted", "actors", "replay", "parallel",
+         "kernels.native", "kernels.convs", "kernels", "config",
+         "datasets", "envs", "scripted", "actors", "replay", "parallel",
          "runs", "evaluation", "selfteach", "experts", "train")
 METHOD = ("networks", "subgoals", "losses", "learner")
 METHOD_THIRD_PARTY = {"jax", "flax", "optax", "chex", "numpy"}
@@ -32,19 +34,39 @@ def _imports(path: Path, package: str) -> set[str]:
     return out
 
 
+def _modules() -> dict[str, Path]:
+    """sgrl's modules by ORDER's names: "train", "kernels" (an __init__), "kernels.native"."""
+    out = {}
+    for path in sorted((ROOT / "sgrl").rglob("*.py")):
+        parts = path.relative_to(ROOT / "sgrl").with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if parts:
+            out[".".join(parts)] = path
+    return out
+
+
+def _module_of(name: str) -> str | None:
+    """The ORDER module an imported dotted name lands in (the longest one that prefixes it)."""
+    parts = name.split(".")[1:] if name.startswith("sgrl.") else []
+    for i in range(len(parts), 0, -1):
+        if ".".join(parts[:i]) in ORDER:
+            return ".".join(parts[:i])
+    return None
+
+
 def _sgrl_edges() -> dict[str, set[str]]:
     edges = {}
-    for path in sorted((ROOT / "sgrl").glob("*.py")):
-        if path.stem == "__init__":
-            continue
-        names = _imports(path, "sgrl")
-        edges[path.stem] = {n.split(".")[1] for n in names
-                            if n.startswith("sgrl.") and n.split(".")[1] in ORDER}
+    for name, path in _modules().items():
+        package = ".".join(["sgrl", *name.split(".")[:-1 if path.stem != "__init__" else None]])
+        targets = {_module_of(n) for n in _imports(path, package)} - {None, name}
+        # A module's own packages are imported before it runs: no edge to them.
+        edges[name] = {t for t in targets if not name.startswith(t + ".")}
     return edges
 
 
 def test_every_sgrl_module_has_a_place_in_the_layers():
-    modules = {p.stem for p in (ROOT / "sgrl").glob("*.py")} - {"__init__"}
+    modules = set(_modules())
     assert modules == set(ORDER), (
         f"add {sorted(modules - set(ORDER))} to ORDER here and to docs/interfaces.md "
         f"(or drop {sorted(set(ORDER) - modules)})")
@@ -52,13 +74,13 @@ def test_every_sgrl_module_has_a_place_in_the_layers():
 
 def test_sgrl_imports_go_down_the_layers_only():
     rank = {m: i for i, m in enumerate(ORDER)}
-    up = [f"sgrl/{m}.py imports sgrl.{t}" for m, targets in _sgrl_edges().items()
+    up = [f"sgrl.{m} imports sgrl.{t}" for m, targets in _sgrl_edges().items()
           for t in sorted(targets) if rank[t] >= rank[m]]
     assert not up, "imports against docs/interfaces.md's layers: " + "; ".join(up)
 
 
 def test_the_library_never_imports_experiments_and_the_method_no_machine():
-    for path in (ROOT / "sgrl").glob("*.py"):
+    for path in (ROOT / "sgrl").rglob("*.py"):
         names = _imports(path, "sgrl")
         assert not any(n.split(".")[0] == "experiments" for n in names), path
         if path.stem in METHOD:

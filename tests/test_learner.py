@@ -9,12 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgrl import learner, onednn, subgoals
+from sgrl import kernels, learner, subgoals
+from sgrl.kernels import native
 from sgrl.learner import Batch, LearnerConfig
 
 SHAPE = (16, 16, 1)  # small frames keep compiles short; the layers are the paper's
 B, N_STEP, A = 8, 3, 3
-CFG = LearnerConfig(agent="ours", num_actions=A, n_step=N_STEP, target_period=2)
+# On the backend the trainer uses (sgrl.kernels.backend("auto")).
+CFG = LearnerConfig(agent="ours", num_actions=A, n_step=N_STEP, target_period=2,
+                   backend=kernels.backend())
 init = jax.jit(learner.init, static_argnums=(1, 2))
 
 
@@ -81,9 +84,10 @@ def test_gradient_routing(memory):
     assert not _leaves_zero(tpg["extractor"]["w_v"])
 
 
-@pytest.mark.parametrize("mode", ["auto", "loop"])
+@pytest.mark.parametrize("mode", ["auto", "loop", "batched"])
 def test_vmap_over_three_seeds_equals_three_single_seed_updates(memory, jit_update, mode):
-    """"auto" is "map" where the native kernels are built (and "loop" elsewhere)."""
+    """"auto" is "map" where the native kernels are built (and "loop" elsewhere); "batched"
+    is the reference backend's vmap traced through the update."""
     # Fresh containers (the test edits them) and fresh keys: slicing a key consumes it.
     state = jax.tree.map(lambda x: x, _seed_states())
     state = state.replace(key=jax.random.split(jax.random.key(2), 3))
@@ -93,7 +97,8 @@ def test_vmap_over_three_seeds_equals_three_single_seed_updates(memory, jit_upda
     mem = subgoals.broadcast_seeds(memory, 3)
     mem = mem.replace(mask=mem.mask.at[1, ::2].set(False))
     batch = make_batch(np.random.default_rng(2), lead=(3,))
-    cfg = dataclasses.replace(CFG, seed_vmap=mode)
+    cfg = dataclasses.replace(CFG, backend=kernels.backend(
+        seed_vmap=None if mode == "auto" else mode))
     vmapped = jax.jit(jax.vmap(learner.make_update(cfg), (0, 0, subgoals.seed_axes(mem))))
     new, metrics = vmapped(state, batch, mem)
     for s in range(3):
@@ -113,7 +118,7 @@ def test_different_seed_keys_give_different_params():
             assert not np.allclose(leaf[0], leaf[1]) and not np.allclose(leaf[1], leaf[2])
 
 
-@pytest.mark.skipif(not onednn.available(), reason="seed_vmap='map' is for the native kernels")
+@pytest.mark.skipif(not native.available(), reason="seed_vmap='map' is for the native kernels")
 def test_seed_map_reuses_one_seeds_buffers(memory):
     """seed_vmap="map" runs the seeds as one lax.map body, so its temporary buffers do
     not grow with the seed count (446 kB at S = 2 and 4 when written, one seed 202 kB:
@@ -130,7 +135,8 @@ def test_seed_map_reuses_one_seeds_buffers(memory):
     one = temp(learner.make_update(CFG), state, spec(batch), memory)
     seeds = {}
     for mode in ("map", "loop"):
-        update = learner.make_update(dataclasses.replace(CFG, seed_vmap=mode))
+        update = learner.make_update(dataclasses.replace(
+            CFG, backend=kernels.backend(seed_vmap=mode)))
         for s in (2, 4):
             mem = subgoals.broadcast_seeds(memory, s)
             seeds[mode, s] = temp(jax.vmap(update, (0, 0, subgoals.seed_axes(mem))),
@@ -139,9 +145,13 @@ def test_seed_map_reuses_one_seeds_buffers(memory):
     assert seeds["loop", 4] - seeds["loop", 2] > 1.5 * one, (one, seeds)
 
 
-def test_seed_vmap_must_be_known():
+def test_backend_choices_must_be_known():
     with pytest.raises(ValueError, match="seed_vmap must be one of"):
-        learner.make_update(dataclasses.replace(CFG, seed_vmap="scan"))
+        kernels.backend(seed_vmap="scan")
+    with pytest.raises(ValueError, match="needs a per_seed wrapper"):
+        learner.Backend(seed_vmap="loop")
+    with pytest.raises(ValueError, match="kernels must be one of"):
+        kernels.backend("fast")
 
 
 def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
@@ -154,7 +164,7 @@ def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
     with the native kernels it would count little but the per-seed slices (1.34×
     measured at commit b5b7d52, of a much smaller total). The seed loop is the same for every
     encoder."""
-    cfg = dataclasses.replace(CFG, encoder_impl="seed")
+    cfg = dataclasses.replace(CFG, backend=kernels.backend("seed"))
     update, batch = learner.make_update(cfg), make_batch(np.random.default_rng(7))
     state = init(jax.random.key(7), cfg, SHAPE)
 

@@ -235,8 +235,8 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
     from sgrl.runs import load_trained
 
     trained = load_trained(reference)
-    # The encoder the refresh runs (oneDNN's bf16 products where built: L.refresh_math).
-    enc = L.encoder(trained.lcfg, trained.lcfg.encoder_impl, L.refresh_math(trained.lcfg))
+    # The encoder the refresh runs (oneDNN's bf16 products where built: sgrl.kernels).
+    enc = L.encoder(trained.lcfg, "refresh")
     frames = np.asarray(trained.memory.frames)
     for i in range(trained.cfg.seeds):
         best = jax.tree.map(lambda x, i=i: x[i], trained.best_params)

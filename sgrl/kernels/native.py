@@ -1,29 +1,30 @@
-"""sgrl's native kernels as XLA FFI calls: oneDNN's convolutions and the encoder's pools.
+"""sgrl's native kernels as XLA FFI calls: oneDNN's convolutions, the encoder's pools
+and the extractor's top-k.
 
 XLA's CPU convolutions (Eigen) need the weight gradient's operands transposed
 ([C, H, W, B] and [H, W, B, F]). Per layer and pass on this machine they take from
 about oneDNN's time (the second layer's input gradient) to 3.8 × it (the weight
 gradients), transposes included (``python -m experiments.bench_layers``; the range
 quoted in commit ``68d8439``).
-``sgrl/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
+``sgrl/kernels/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
-as three FFI handlers, and ``sgrl/_native/pool.cc`` the 3×3/2 max-pool with its bias
+as three FFI handlers, and ``sgrl/kernels/_native/pool.cc`` the 3×3/2 max-pool with its bias
 and ReLU (forward with an int8 residual, forward without, backward; docs/method.md,
 "Native pool") and the encoder's one-channel first block, convolution and pool fused
 (the same three passes, kernel and bias gradients; "Fused first block"), and
-``sgrl/_native/topk.cc`` the extractor's scores with their exact top-k in one pass
+``sgrl/kernels/_native/topk.cc`` the extractor's scores with their exact top-k in one pass
 (``dot_top_k``; "Native top-k"); this module builds, loads and calls them. The
-convolutions and pools run on one worker thread (``sgrl/_native/worker.h``), so one
+convolutions and pools run on one worker thread (``sgrl/kernels/_native/worker.h``), so one
 OpenMP team serves them all; the top-k, single-threaded, on XLA's calling thread.
 
 Build (the Makefile does it after installing; needs g++ and the
 ``onednn-devel-cpu-gomp`` wheel, a Linux x86-64 dependency of sgrl)::
 
-    python -m sgrl.onednn build
+    python -m sgrl.kernels.native build
 
 Without the library (another OS, no compiler, a GPU backend) ``available()`` is
-False and the encoder's ``impl="auto"`` falls back to XLA's convolutions
-(``impl="seed"``): the same function, another rounding.
+False and ``sgrl.kernels.backend("auto")`` falls back to XLA's convolutions
+(the "seed" backend): the same function, another rounding.
 """
 
 import ctypes
@@ -38,7 +39,7 @@ import numpy as np
 NATIVE = Path(__file__).parent / "_native"
 SOURCES = (NATIVE / "onednn_conv.cc", NATIVE / "pool.cc", NATIVE / "topk.cc")
 HEADERS = (NATIVE / "worker.h",)
-LIBRARY = NATIVE / "libsgrl_onednn.so"
+LIBRARY = NATIVE / "libsgrl_kernels.so"
 _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_onednn_conv_bwd_data": "SgrlOnednnConvBwdData",
              "sgrl_onednn_conv_bwd_weights": "SgrlOnednnConvBwdWeights",
@@ -86,7 +87,7 @@ def available() -> bool:
     stale = [p.name for p in SOURCES + HEADERS if LIBRARY.stat().st_mtime < p.stat().st_mtime]
     if stale:
         print(f"sgrl: {LIBRARY.name} is older than {', '.join(stale)}; using XLA's "
-              "convolutions (rebuild: python -m sgrl.onednn build)", file=sys.stderr)
+              "convolutions (rebuild: python -m sgrl.kernels.native build)", file=sys.stderr)
         return False
     # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
     # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
@@ -109,7 +110,7 @@ def available() -> bool:
 def _call(name: str, out, *args: jax.Array, vmap_method: str = "sequential", **attrs):
     if not available():
         raise RuntimeError("sgrl's native kernels (oneDNN convolutions, pools) are not "
-                           "built: python -m sgrl.onednn build (or use encoder impl 'seed')")
+                           "built: python -m sgrl.kernels.native build (or use the backend 'seed')")
     ys = jax.ffi.ffi_call(name, out, vmap_method=vmap_method)(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
@@ -278,13 +279,13 @@ def dot_top_k(q: jax.Array, keys: jax.Array, mask: jax.Array, k: int) -> jax.Arr
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] != ["build"]:
-        print("usage: python -m sgrl.onednn build [--optional]", file=sys.stderr)
+        print("usage: python -m sgrl.kernels.native build [--optional]", file=sys.stderr)
         return 2
     try:
         build()
     except RuntimeError as e:
         # --optional (the Makefile): a missing toolchain is not an error, sgrl falls back.
-        print(f"sgrl.onednn: {e}", file=sys.stderr)
+        print(f"sgrl.kernels.native: {e}", file=sys.stderr)
         return 0 if "--optional" in argv else 1
     return 0
 
