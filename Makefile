@@ -37,7 +37,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 $(NATIVE): $(wildcard sgrl/kernels/_native/*.cc sgrl/kernels/_native/*.h) $(STAMP)
-	$(PY) -m sgrl.kernels.native build --optional
+	$(PY) -m sgrl.kernels build --optional
 
 test: $(STAMP) $(NATIVE)
 	$(RUNPY) -m pytest -q -ra $(ARGS)

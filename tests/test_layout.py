@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # A package's __init__ is its own name ("kernels"), its modules are "kernels.native" etc.
 ORDER = ("tasks", "seeding", "allocator", "reaper", "checkpoint", "logs",
          "networks", "subgoals", "losses", "learner",
-         "kernels.native", "kernels.convs", "kernels", "config",
+         "kernels.native", "kernels.convs", "kernels", "kernels.__main__", "config",
          "datasets", "envs", "scripted", "actors", "replay", "parallel",
          "runs", "evaluation", "selfteach", "experts", "train")
 METHOD = ("networks", "subgoals", "losses", "learner")

@@ -63,7 +63,7 @@ def resolve(name: str = "auto") -> str:
         return "native" if _native_here() else "seed"
     if name == "native" and not _native_here():
         raise ValueError("kernels='native' needs sgrl's native kernels built and the CPU as "
-                         "JAX's backend: python -m sgrl.kernels.native build (make install "
+                         "JAX's backend: python -m sgrl.kernels build (make install "
                          "does it), or use 'auto'")
     return name
 

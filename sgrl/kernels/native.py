@@ -20,7 +20,7 @@ OpenMP team serves them all; the top-k, single-threaded, on XLA's calling thread
 Build (the Makefile does it after installing; needs g++ and the
 ``onednn-devel-cpu-gomp`` wheel, a Linux x86-64 dependency of sgrl)::
 
-    python -m sgrl.kernels.native build
+    python -m sgrl.kernels build
 
 Without the library (another OS, no compiler, a GPU backend) ``available()`` is
 False and ``sgrl.kernels.backend("auto")`` falls back to XLA's convolutions
@@ -87,7 +87,7 @@ def available() -> bool:
     stale = [p.name for p in SOURCES + HEADERS if LIBRARY.stat().st_mtime < p.stat().st_mtime]
     if stale:
         print(f"sgrl: {LIBRARY.name} is older than {', '.join(stale)}; using XLA's "
-              "convolutions (rebuild: python -m sgrl.kernels.native build)", file=sys.stderr)
+              "convolutions (rebuild: python -m sgrl.kernels build)", file=sys.stderr)
         return False
     # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
     # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
@@ -110,7 +110,7 @@ def available() -> bool:
 def _call(name: str, out, *args: jax.Array, vmap_method: str = "sequential", **attrs):
     if not available():
         raise RuntimeError("sgrl's native kernels (oneDNN convolutions, pools) are not "
-                           "built: python -m sgrl.kernels.native build (or use the backend 'seed')")
+                           "built: python -m sgrl.kernels build (or use the backend 'seed')")
     ys = jax.ffi.ffi_call(name, out, vmap_method=vmap_method)(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
@@ -279,16 +279,13 @@ def dot_top_k(q: jax.Array, keys: jax.Array, mask: jax.Array, k: int) -> jax.Arr
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] != ["build"]:
-        print("usage: python -m sgrl.kernels.native build [--optional]", file=sys.stderr)
+        print("usage: python -m sgrl.kernels build [--optional]", file=sys.stderr)
         return 2
     try:
         build()
     except RuntimeError as e:
         # --optional (the Makefile): a missing toolchain is not an error, sgrl falls back.
-        print(f"sgrl.kernels.native: {e}", file=sys.stderr)
+        print(f"sgrl.kernels: {e}", file=sys.stderr)
         return 0 if "--optional" in argv else 1
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
