@@ -187,6 +187,56 @@ def epsilon(cfg: Config, epoch: int) -> float:
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay**epoch)
 
 
+@dataclasses.dataclass
+class EpochStats:
+    """One epoch's accumulators for this process's S seeds, what its metrics lines
+    average; they save and restore themselves (a checkpoint can fall mid-epoch).
+
+    Attributes:
+      update_metrics: each update's metrics ([S] arrays), in order.
+      train_returns: per seed, the returns of the training episodes that ended.
+      guidance_sum, guidance_count: the guidance rewards stored (sum per seed, count).
+      action_counts: i64[S, A], the training actions taken.
+      refresh_changed: per seed, the fraction of chosen pairs that the epoch's first
+        memory refresh changed (None until it ran).
+    """
+
+    num_seeds: int
+    num_actions: int
+    update_metrics: list[dict[str, Any]] = dataclasses.field(init=False)
+    train_returns: list[list[float]] = dataclasses.field(init=False)
+    guidance_sum: np.ndarray = dataclasses.field(init=False)
+    guidance_count: int = dataclasses.field(init=False)
+    action_counts: np.ndarray = dataclasses.field(init=False)
+    refresh_changed: list[float] | None = dataclasses.field(init=False)
+
+    def __post_init__(self):
+        S = self.num_seeds
+        self.update_metrics, self.train_returns = [], [[] for _ in range(S)]
+        self.guidance_sum, self.guidance_count = np.zeros(S), 0
+        self.action_counts = np.zeros((S, self.num_actions), np.int64)
+        self.refresh_changed = None
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able; the keys of a checkpoint's host record."""
+        return {"update_metrics": [{k: np.asarray(v).tolist() for k, v in m.items()}
+                                   for m in self.update_metrics],
+                "train_returns": self.train_returns,
+                "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
+                "action_counts": self.action_counts.tolist(),
+                "refresh_changed": self.refresh_changed}
+
+    def load_state_dict(self, host: dict[str, Any]) -> None:
+        self.update_metrics = [{k: np.asarray(v, np.float32) for k, v in m.items()}
+                               for m in host["update_metrics"]]
+        self.train_returns = host["train_returns"]
+        self.guidance_sum = np.asarray(host["guidance_sum"])
+        self.guidance_count = host["guidance_count"]
+        if "action_counts" in host:  # (absent from checkpoints older than the diagnostics)
+            self.action_counts = np.asarray(host["action_counts"], np.int64)
+            self.refresh_changed = host["refresh_changed"]
+
+
 # ------------------------------------------------------------------------- the run
 class Run:
     """One training run of S seeds: its environments, buffers, learner and counters."""
@@ -246,13 +296,7 @@ class Run:
         self.timers = dict.fromkeys(TIMERS, 0.0)
 
     def _new_epoch_accumulators(self) -> None:
-        self.update_metrics: list[dict[str, Any]] = []
-        self.train_returns: list[list[float]] = [[] for _ in self.seeds]
-        self.guidance_sum = np.zeros(len(self.seeds))
-        self.guidance_count = 0
-        self.action_counts = np.zeros((len(self.seeds), self.lcfg.num_actions), np.int64)
-        # Per seed, the fraction of chosen pairs that the epoch's first refresh changed.
-        self.refresh_changed: list[float] | None = None
+        self.stats = EpochStats(len(self.seeds), self.lcfg.num_actions)
 
     # ----------------------------------------------------------------- acting
     def streams(self, rows: np.ndarray) -> np.ndarray:
@@ -275,7 +319,7 @@ class Run:
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs_.step(actions)
         self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
-        np.add.at(self.action_counts, (self.seed_of_row, actions), 1)
+        np.add.at(self.stats.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
         if self.learner.uses_memory:
             self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
@@ -285,7 +329,7 @@ class Run:
                                                    self.mesh.shard(self.streams(next_obs)))
                 self._store_guidance(aux["guide_x"], x_final, aux["guide_g"], ended)
         for i in np.flatnonzero(ended):
-            self.train_returns[i // self.k].append(float(finished[i]))
+            self.stats.train_returns[i // self.k].append(float(finished[i]))
         with self.timed("env_time"):
             envs_.reset_rows(np.flatnonzero(ended))
         if ended.any():
@@ -295,8 +339,8 @@ class Run:
         r_i = self.mesh.local(self.learner.guidance(self.state.params, phi_tm1, phi_t,
                                                     g_tm1)).reshape(-1)
         self.replay.set_guidance(r_i, which)
-        self.guidance_sum += self.train_envs.per_seed(np.where(which, r_i, 0.0))
-        self.guidance_count += int(which.sum())
+        self.stats.guidance_sum += self.train_envs.per_seed(np.where(which, r_i, 0.0))
+        self.stats.guidance_count += int(which.sum())
 
     # --------------------------------------------------------------- learning
     def learn(self) -> None:
@@ -328,11 +372,11 @@ class Run:
             self._non_finite(~finite)
         metrics = self.mesh.local(metrics)
         metrics["nan_skipped"] = self.mesh.local(~finite).astype(np.float32)
-        self.update_metrics.append(metrics)
+        self.stats.update_metrics.append(metrics)
 
     def refresh_memory(self) -> None:
         probe = None
-        if self.refresh_changed is None and not self.mesh.any(self.replay.size().min() < 1):
+        if self.stats.refresh_changed is None and not self.mesh.any(self.replay.size().min() < 1):
             # The epoch's first refresh: which chosen pairs of a batch of states it changes.
             probe = self.mesh.shard(self.diagnostic_batch(tag=1).obs)
             before = self.mesh.local(self.learner.chosen(self.state.params, probe, self.memory))
@@ -342,7 +386,7 @@ class Run:
         if probe is not None:
             after = self.mesh.local(self.learner.chosen(self.state.params, probe, self.memory))
             kept = (np.asarray(before)[..., :, None] == np.asarray(after)[..., None, :]).any(-1)
-            self.refresh_changed = (1.0 - kept.mean(axis=(1, 2))).tolist()
+            self.stats.refresh_changed = (1.0 - kept.mean(axis=(1, 2))).tolist()
 
     def diagnostic_batch(self, tag: int = 0) -> L.Batch:
         """A replay batch drawn with its own generators (a function of the seed, the step
@@ -408,13 +452,14 @@ class Run:
         """The metrics lines of a finished epoch, one per seed."""
         cfg = self.cfg
         means: dict[str, np.ndarray] = {}
-        if self.update_metrics:
-            stacked = self.update_metrics
+        stats = self.stats
+        if stats.update_metrics:
+            stacked = stats.update_metrics
             for name in stacked[0]:
                 means[name] = np.mean(np.stack([np.asarray(m[name]) for m in stacked]), 0)
-        guidance = self.guidance_sum / max(1, self.guidance_count / len(self.seeds))
+        guidance = stats.guidance_sum / max(1, stats.guidance_count / len(self.seeds))
         diagnostics = self.diagnostics()
-        actions = self.action_counts / np.maximum(1, self.action_counts.sum(1, keepdims=True))
+        actions = stats.action_counts / np.maximum(1, stats.action_counts.sum(1, keepdims=True))
         env_steps = cfg.steps_per_epoch
         train_restarts = self.train_envs.per_seed(self.train_envs.restarts)
         lines = []
@@ -424,18 +469,18 @@ class Run:
                         eval_return_mean=float(np.mean(eval_returns[i])),
                         eval_return_std=float(np.std(eval_returns[i])),
                         eval_episodes=len(eval_returns[i]),
-                        train_episode_returns=self.train_returns[i],
-                        train_episodes=len(self.train_returns[i]),
+                        train_episode_returns=stats.train_returns[i],
+                        train_episodes=len(stats.train_returns[i]),
                         guidance_mean=float(guidance[i]),
                         env_restarts=int(train_restarts[i] + self.eval_envs.restarts[i]))
             line.update({k: float(np.asarray(v)[i].mean()) for k, v in means.items()})
             line.update({k: float(v[i]) for k, v in diagnostics.items()})
             line.update(train_action_frac=[round(float(x), 4) for x in actions[i]],
-                        refresh_pairs_changed=(None if self.refresh_changed is None
-                                               else float(self.refresh_changed[i])))
+                        refresh_pairs_changed=(None if stats.refresh_changed is None
+                                               else float(stats.refresh_changed[i])))
             line.update(epoch_time=epoch_time, wall_time=wall_time,
                         env_steps_per_s=env_steps * cfg.seeds / epoch_time,
-                        updates_per_s=len(self.update_metrics) * cfg.seeds / epoch_time,
+                        updates_per_s=len(stats.update_metrics) * cfg.seeds / epoch_time,
                         host_time=epoch_time - sum(self.timers.values()), **self.timers)
             lines.append(line)
         return lines
@@ -448,11 +493,7 @@ class Run:
             "train_envs": self.train_envs.host_state(),
             "eval_restarts": self.eval_envs.restarts.tolist(),
             "replay_rng": self.replay.rng_states(),
-            "update_metrics": [{k: np.asarray(v).tolist() for k, v in m.items()}
-                               for m in self.update_metrics],
-            "train_returns": self.train_returns,
-            "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
-            "action_counts": self.action_counts.tolist(), "refresh_changed": self.refresh_changed,
+            **self.stats.state_dict(),
             "pending": self.pending.tolist(),
             "prev_phi": None if self.prev_phi is None else self.mesh.local(self.prev_phi).tolist(),
             "prev_g": None if self.prev_g is None else self.mesh.local(self.prev_g).tolist(),
@@ -486,14 +527,7 @@ class Run:
         self.t, self.updates = host["t"], host["updates"]
         self.train_envs.restore(host["train_envs"])
         self.eval_envs.restarts[:] = host["eval_restarts"]
-        self.update_metrics = [{k: np.asarray(v, np.float32) for k, v in m.items()}
-                               for m in host["update_metrics"]]
-        self.train_returns = host["train_returns"]
-        self.guidance_sum = np.asarray(host["guidance_sum"])
-        self.guidance_count = host["guidance_count"]
-        if "action_counts" in host:  # (absent from checkpoints older than the diagnostics)
-            self.action_counts = np.asarray(host["action_counts"], np.int64)
-            self.refresh_changed = host["refresh_changed"]
+        self.stats.load_state_dict(host)
         self.pending = np.asarray(host["pending"], bool)
         # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
         as_f32 = lambda x: None if x is None else jnp.asarray(  # noqa: E731
