@@ -223,7 +223,7 @@ def bench_defaults(rng, memory, peak):
     times |= interleaved({"dqn xla": update_step(lcfg("dqn", "seed"), opts, rng, memory),
                           "ours xla": update_step(lcfg("ours", "seed"), opts, rng, memory)})
     t_dqn, t_ours = times["dqn"], times["ours"]
-    impl = dqn.backend.name.split(":")[0]
+    impl = kernels.resolve("auto")  # the backend dqn and ours ran on
     row("dqn update (sgrl default)", 1 / t_dqn, "updates/s",
         f"encoder={impl}, xla=learner.compiler_options('update')")
     row(f"ours update (memory of {N_PAIRS} pairs)", 1 / t_ours, "updates/s", f"encoder={impl}")

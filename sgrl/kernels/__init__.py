@@ -60,16 +60,12 @@ def resolve(name: str = "auto") -> str:
     if name not in BACKENDS:
         raise ValueError(f"kernels must be one of {BACKENDS}, not {name!r}")
     if name == "auto":
-        return "native" if _native_here() else "seed"
-    if name == "native" and not _native_here():
+        return "native" if native.available() else "seed"
+    if name == "native" and not native.available():
         raise ValueError("kernels='native' needs sgrl's native kernels built and the CPU as "
                          "JAX's backend: python -m sgrl.kernels build (make install "
                          "does it), or use 'auto'")
     return name
-
-
-def _native_here() -> bool:
-    return jax.default_backend() == "cpu" and native.available()
 
 
 def backend(name: str = "auto", *, encoder: str | None = None, act: str | None = None,
