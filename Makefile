@@ -1,5 +1,5 @@
-# sgrl — every target creates .venv on first use and reinstalls only when pyproject.toml
-# (or EXTRAS: dev, or dev,gpu for NVIDIA GPUs) changes.
+# sgrl — every target creates .venv on first use and reinstalls only when pyproject.toml,
+# setup.py, the native kernels' sources or EXTRAS (dev, or dev,gpu for NVIDIA GPUs) change.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -23,29 +23,25 @@ RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
 .PHONY: install test test-fast bench exp expert paper report study study-report lint clean
 
-# sgrl's native kernels: oneDNN's convolutions, the pools and the top-k
-# (sgrl/kernels/native.py); where they cannot be built (no g++, not Linux x86-64) the
-# build says why and sgrl runs on XLA's formulations (sgrl.kernels.backend("auto")).
-NATIVE := sgrl/kernels/_native/libsgrl_kernels.so
+# `pip install` builds sgrl's native kernels too (setup.py: oneDNN's convolutions, the
+# pools, the top-k); where they cannot be built (no g++, not Linux x86-64) the install
+# still succeeds and sgrl runs on XLA. The line it prints after installing says which.
+install: $(STAMP)
 
-install: $(STAMP) $(NATIVE)
-
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py $(wildcard sgrl/kernels/_native/*.cc sgrl/kernels/_native/*.h)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
+	$(PY) -m sgrl.kernels
 	touch $(STAMP)
 
-$(NATIVE): $(wildcard sgrl/kernels/_native/*.cc sgrl/kernels/_native/*.h) $(STAMP)
-	$(PY) -m sgrl.kernels build --optional
-
-test: $(STAMP) $(NATIVE)
+test: $(STAMP)
 	$(RUNPY) -m pytest -q -ra $(ARGS)
 
-test-fast: $(STAMP) $(NATIVE)
+test-fast: $(STAMP)
 	$(RUNPY) -m pytest -q -ra -m "not slow" $(ARGS)
 
-bench: $(STAMP) $(NATIVE)
+bench: $(STAMP)
 	$(RUNPY) -m experiments.bench $(ARGS)
 
 # Train AGENT on TASK for SEEDS seeds with PRESET; the same command resumes RUN. The
@@ -53,35 +49,35 @@ bench: $(STAMP) $(NATIVE)
 # every agent but dqn reads) is collected.
 EXP_ARGS = $(PRESET) --task $(TASK) --profile $(PROFILE) --agent $(AGENT) --seeds $(SEEDS) \
 	  --envs-per-seed $(ENVS_PER_SEED) --expert $(EXPERT_FILE) --run-dir $(RUN_DIR) $(ARGS)
-exp: $(STAMP) $(NATIVE)
+exp: $(STAMP)
 	@$(RUNPY) -m experiments.exp $(EXP_ARGS) --check
 	@$(if $(filter dqn,$(AGENT)),true,test -f $(EXPERT_FILE) || $(RUNPY) -m sgrl.experts \
 	  --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE))
 	$(RUNPY) -m experiments.exp $(EXP_ARGS)
 
 # Collect the expert dataset of TASK (10,000 state pairs of a 0.05-greedy expert).
-expert: $(STAMP) $(NATIVE)
+expert: $(STAMP)
 	$(RUNPY) -m sgrl.experts --task $(TASK) --profile $(PROFILE) --expert $(EXPERT) --out $(EXPERT_FILE) $(ARGS)
 
 # The paper's comparison (agents x TASK, or TASK=all), resumable; then its tables and plots.
-paper: $(STAMP) $(NATIVE)
+paper: $(STAMP)
 	$(RUNPY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) \
 	  --preset $(PRESET) $(ARGS)
 
 # The diagnostic study (experiments/study.py): STAGE=screen or confirm, resumable; then
 # results/study.md. `make study-report` rebuilds the report from results/study/ alone.
 STAGE ?= screen
-study: $(STAMP) $(NATIVE)
+study: $(STAMP)
 	$(RUNPY) -m experiments.study run --stage $(STAGE) $(ARGS)
 
 study-report: $(STAMP)
 	$(PY) -m experiments.study report $(ARGS)
 
-report: $(STAMP) $(NATIVE)
+report: $(STAMP)
 	$(RUNPY) -m experiments.report $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) .pytest_cache $(NATIVE)
+	rm -rf $(VENV) .pytest_cache build sgrl/kernels/_native/*.so

@@ -65,7 +65,7 @@ def main() -> None:
         impls += [("oneDNN fp32", convs.dnn_conv), ("oneDNN bf16 products",
                                                         convs.dnn_conv_bf16)]
     else:
-        print("(oneDNN convolutions not built: python -m sgrl.kernels build)")
+        print(native.status())
     opts = learner.compiler_options("update")
     print("| layer, batch 64 | formulation | forward (ms) | input grad (ms) | weight grad (ms) |")
     print("|---|---|---|---|---|")

@@ -130,5 +130,5 @@ def test_auto_falls_back_to_xla_where_the_native_kernels_are_not_built(monkeypat
     b = kernels.backend("auto")
     assert b.update_block is convs.make_block("seed") and b.seed_vmap == "loop"
     assert b.top_k is not kernels.native_top_k
-    with pytest.raises(ConfigError, match="--kernels native: .*python -m sgrl.kernels build"):
+    with pytest.raises(ConfigError, match="--kernels native: .*pip install -e ."):
         kernels_backend(Config(kernels="native"))

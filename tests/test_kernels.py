@@ -36,7 +36,7 @@ pytestmark = pytest.mark.skipif(not BUILDS_HERE and not native.available(),
 
 
 def test_the_library_is_built_and_auto_picks_it():
-    assert native.available(), "run: python -m sgrl.kernels build (make does it)"
+    assert native.available(), "pip install -e . builds it (make install)"
     assert kernels.resolve("auto") == "native"
     b = kernels.backend()
     assert b.update_block is convs.make_block("onednn") and b.act_block is convs.make_block("seed")

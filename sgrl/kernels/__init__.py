@@ -8,7 +8,8 @@ builds them:
 * ``convs``: the encoder's formulations (XLA's convolutions once per seed under vmap,
   on the space-to-depth grid; im2col matmuls; oneDNN's convolutions and the native
   pools) and ``per_seed``, the rule that runs a function once per vmapped seed;
-* ``native``: the C++ kernels (``_native/``), their build, loading and FFI calls.
+* ``native``: the C++ kernels (``_native/``, built by ``pip install``: setup.py), their
+  loading and FFI calls.
 
 ``backend(name)`` is the one choice a caller makes::
 
@@ -63,8 +64,7 @@ def resolve(name: str = "auto") -> str:
         return "native" if native.available() else "seed"
     if name == "native" and not native.available():
         raise ValueError("kernels='native' needs sgrl's native kernels built and the CPU as "
-                         "JAX's backend: python -m sgrl.kernels build (make install "
-                         "does it), or use 'auto'")
+                         f"JAX's backend: {native.REBUILD} builds them, or use 'auto'")
     return name
 
 

@@ -1,9 +1,7 @@
-"""``python -m sgrl.kernels build [--optional]``: builds sgrl's native kernels
-(``sgrl.kernels.native.build``; the Makefile runs it after installing)."""
-
-import sys
+"""``python -m sgrl.kernels``: one line, whether sgrl's native kernels run here
+(``sgrl.kernels.native.status``; the Makefile prints it after installing)."""
 
 from sgrl.kernels import native
 
 if __name__ == "__main__":
-    sys.exit(native.main())
+    print(native.status())

@@ -17,19 +17,17 @@ and ReLU (forward with an int8 residual, forward without, backward; docs/method.
 convolutions and pools run on one worker thread (``sgrl/kernels/_native/worker.h``), so one
 OpenMP team serves them all; the top-k, single-threaded, on XLA's calling thread.
 
-Build (the Makefile does it after installing; needs g++ and the
-``onednn-devel-cpu-gomp`` wheel, a Linux x86-64 dependency of sgrl)::
-
-    python -m sgrl.kernels build
-
-Without the library (another OS, no compiler, a GPU backend) ``available()`` is
+``pip install`` builds the library (setup.py: an optional setuptools extension that
+compiles against jaxlib's FFI headers and links the ``onednn-devel-cpu-gomp`` wheel,
+a Linux x86-64 dependency of sgrl); ``python -m sgrl.kernels`` says whether it is
+there. Without it (another OS, no compiler, a GPU backend) ``available()`` is
 False and ``sgrl.kernels.backend("auto")`` falls back to XLA's convolutions
 (the "seed" backend): the same function, another rounding.
 """
 
 import ctypes
 import functools
-import subprocess
+import importlib.metadata
 import sys
 from pathlib import Path
 
@@ -50,32 +48,25 @@ _HANDLERS = {"sgrl_onednn_conv_fwd": "SgrlOnednnConvFwd",
              "sgrl_dot_top_k": "SgrlDotTopK"}
 
 
-def build(quiet: bool = False) -> Path:
-    """Compiles ``SOURCES`` into ``LIBRARY`` against this environment's oneDNN and jaxlib.
+REBUILD = "pip install -e . (make install)"
 
-    ``-fopenmp`` links the system's GNU OpenMP, the runtime the gomp build of oneDNN
-    uses too, so the pools and the convolutions share one thread team.
+
+def _load_onednn() -> None:
+    """Loads the installed oneDNN (``libdnnl.so.3``) where the library's ``NEEDED`` entry
+    finds it: the library records no path, because pip builds it in a temporary
+    environment whose oneDNN is gone afterwards.
 
     Raises:
-      RuntimeError: naming what is missing (the compiler, oneDNN's headers) and the fix.
+      OSError: naming what is missing.
     """
-    prefix = Path(sys.prefix)
-    if not (prefix / "include" / "oneapi" / "dnnl" / "dnnl.hpp").exists():
-        raise RuntimeError(f"oneDNN headers not found under {prefix / 'include'}: "
-                           "pip install onednn-devel-cpu-gomp (Linux x86-64)")
-    cmd = ["g++", "-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-w", "-o", str(LIBRARY),
-           *map(str, SOURCES), f"-I{jax.ffi.include_dir()}", f"-I{prefix / 'include'}",
-           f"-L{prefix / 'lib'}", "-ldnnl", f"-Wl,-rpath,{prefix / 'lib'}"]
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True)
-    except FileNotFoundError as e:
-        raise RuntimeError("g++ not found: install a C++ compiler to build sgrl's oneDNN "
-                           "convolutions (sgrl falls back to XLA's without them)") from e
-    if out.returncode:
-        raise RuntimeError(f"building {LIBRARY.name} failed:\n{out.stderr[-4000:]}")
-    if not quiet:
-        print(f"built {LIBRARY}")
-    return LIBRARY
+        dist = importlib.metadata.distribution("onednn-cpu-gomp")
+    except importlib.metadata.PackageNotFoundError:
+        raise OSError("onednn-cpu-gomp is not installed") from None
+    lib = next((f for f in dist.files or () if f.name == "libdnnl.so.3"), None)
+    if lib is None:
+        raise OSError(f"onednn-cpu-gomp {dist.version} has no libdnnl.so.3")
+    ctypes.CDLL(str(dist.locate_file(lib)), mode=ctypes.RTLD_GLOBAL)
 
 
 @functools.cache
@@ -84,10 +75,13 @@ def available() -> bool:
     than its source), loads, and the default backend is the CPU."""
     if jax.default_backend() != "cpu" or not LIBRARY.exists():
         return False
-    stale = [p.name for p in SOURCES + HEADERS if LIBRARY.stat().st_mtime < p.stat().st_mtime]
+    # An editable install keeps the sources beside the library: a library older than
+    # them was built from other code.
+    stale = [p.name for p in SOURCES + HEADERS
+             if p.exists() and LIBRARY.stat().st_mtime < p.stat().st_mtime]
     if stale:
         print(f"sgrl: {LIBRARY.name} is older than {', '.join(stale)}; using XLA's "
-              "convolutions (rebuild: python -m sgrl.kernels build)", file=sys.stderr)
+              f"convolutions (rebuild: {REBUILD})", file=sys.stderr)
         return False
     # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
     # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
@@ -97,6 +91,7 @@ def available() -> bool:
     # spinning) slowed even an XLA-only update in the same process 1.6–2 ×
     # (docs/method.md). A user's setting is never touched.
     try:
+        _load_onednn()
         lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
     except OSError as e:
         print(f"sgrl: cannot load {LIBRARY}: {e}; using XLA's convolutions", file=sys.stderr)
@@ -110,7 +105,7 @@ def available() -> bool:
 def _call(name: str, out, *args: jax.Array, vmap_method: str = "sequential", **attrs):
     if not available():
         raise RuntimeError("sgrl's native kernels (oneDNN convolutions, pools) are not "
-                           "built: python -m sgrl.kernels build (or use the backend 'seed')")
+                           f"built: {REBUILD} (or use the backend 'seed')")
     ys = jax.ffi.ffi_call(name, out, vmap_method=vmap_method)(*args, **attrs)
     # An FFI result carries no manual-axis type. Inside shard_map it would count as
     # invariant over the seed axis, and autodiff would psum its cotangent over seeds.
@@ -276,16 +271,15 @@ def dot_top_k(q: jax.Array, keys: jax.Array, mask: jax.Array, k: int) -> jax.Arr
                  vmap_method="expand_dims")
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] != ["build"]:
-        print("usage: python -m sgrl.kernels build [--optional]", file=sys.stderr)
-        return 2
-    try:
-        build()
-    except RuntimeError as e:
-        # --optional (the Makefile): a missing toolchain is not an error, sgrl falls back.
-        print(f"sgrl.kernels: {e}", file=sys.stderr)
-        return 0 if "--optional" in argv else 1
-    return 0
-
+def status() -> str:
+    """One line: whether the native kernels run here, and if not, why and the fix."""
+    if available():
+        return f"sgrl.kernels: native kernels loaded from {LIBRARY}"
+    if jax.default_backend() != "cpu":
+        why = f"JAX's backend is {jax.default_backend()}, they are CPU kernels"
+    elif not LIBRARY.exists():
+        why = (f"{LIBRARY.name} was not built (the build needs Linux x86-64, g++ and "
+               f"onednn-devel-cpu-gomp; its log: pip install -v -e .)")
+    else:
+        why = "it is stale or does not load (the line above says which)"
+    return f"sgrl.kernels: native kernels not available: {why}; sgrl runs on XLA"
