@@ -105,10 +105,14 @@ def test_a_run_from_before_a_config_field_existed_still_resumes(tmp_path):
 def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_path):
     """`make <target> VAR=bad` ends in `error: …` (status 2 from the CLI), no traceback,
     and the run directory it would use is never created."""
+    import os
     import subprocess
 
     run = tmp_path / "run"
-    proc = subprocess.run(["make", "-s", target, var, f"RUN={run}"], cwd=ROOT,
+    # Under `make test ARGS=...` the outer make's variables reach this one through
+    # MAKEFLAGS; the target must see only `var`.
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
+    proc = subprocess.run(["make", "-s", target, var, f"RUN={run}"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "error:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
