@@ -7,6 +7,20 @@ import pytest
 jax.config.update("jax_debug_key_reuse", True)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _one_compilation_cache_for_the_subprocesses(tmp_path_factory):
+    """The trainer and CLI runs that tests start as subprocesses share one persistent XLA
+    compilation cache, fresh for each session: a 2-seed ours smoke run took 54 s with a
+    cold cache and 26 s with a warm one, with identical metrics. The pytest process
+    itself read its JAX settings at import and keeps compiling in memory (tests inspect
+    freshly compiled executables)."""
+    patch = pytest.MonkeyPatch()
+    patch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.mktemp("xla-cache")))
+    patch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    yield
+    patch.undo()
+
+
 @pytest.fixture(autouse=True)
 def _clear_chex_trace_counter():
     import chex
