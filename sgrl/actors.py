@@ -264,3 +264,107 @@ class EnvGroup:
             env.close()
         if self.pool is not None:
             self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+class Actor:
+    """Acting for this process's seeds: one step of each seed's k training environments,
+    stored in the replay, and the state that acting carries from one step to the next.
+
+    A memory agent's guidance reward r^i of a transition needs φ of the state the
+    transition arrives in, which the next step's act call encodes: the actor carries
+    the previous step's φ and g (`prev_phi`, `prev_g`, [S, k, ...] on the learner's
+    devices) and which environments still wait for theirs (`pending`), and writes r^i
+    into the replay once it is known. A final state is never acted on, so it is
+    encoded at once (`learner.guide_state`).
+
+    Args:
+      envs: the training environments (`EnvGroup`, k = `envs.streams` per seed).
+      replay: this process's `sgrl.replay.Replay`.
+      learner: the run's jitted functions (`sgrl.train.Learner`: `act`, `guidance`,
+        `guide_state`, `uses_memory`).
+      mesh: the run's `sgrl.parallel.SeedMesh`.
+      timed: `timed(name)`, a context manager that adds a block's wall time to the
+        run's timer `name` ("act_time", "env_time").
+    """
+
+    def __init__(self, envs: EnvGroup, replay, learner, mesh, timed):
+        self.envs, self.replay, self.learner, self.mesh = envs, replay, learner, mesh
+        self.timed = timed
+        self.k = envs.streams
+        self.seed_of_row = np.repeat(np.arange(len(envs) // self.k), self.k)
+        self.pending = np.zeros(len(envs), bool)
+        self.prev_phi = self.prev_g = None
+
+    def streams(self, rows: np.ndarray) -> np.ndarray:
+        """[S * k, ...] host rows -> [S, k, ...], the learner's layout."""
+        return rows.reshape(-1, self.k, *rows.shape[1:])
+
+    def start(self) -> None:
+        """Resets every environment and stores each episode's first frame (a new run)."""
+        self.envs.reset_all()
+        self.replay.start(self.envs.obs)
+
+    def step(self, params, memory, keys, counter: int, epsilon: float, stats) -> None:
+        """One ε-greedy step of every environment, stored in the replay.
+
+        Args:
+          params, memory, keys: the learner's [S] parameters, memory and acting keys.
+          counter: the environment step (environment j of a seed acts with the key of
+            step `counter + j`).
+          stats: the epoch's `sgrl.train.EpochStats`, which the step adds to.
+        """
+        envs, mesh, learner = self.envs, self.mesh, self.learner
+        with self.timed("act_time"):
+            actions, aux = learner.act(params, memory, mesh.shard(self.streams(envs.obs)),
+                                       keys, counter, epsilon)
+            # (Conditions on seeds are agreed across processes: every process must launch
+            # the same jitted programs in the same order. With one process `any` is free.)
+            if learner.uses_memory and mesh.any(self.pending.any()):
+                self._store_guidance(params, self.prev_phi, aux["guide_x"], self.prev_g,
+                                     self.pending, stats)
+            actions = mesh.local(actions).reshape(-1)
+        with self.timed("env_time"):
+            next_obs, reward, term, trunc, finished = envs.step(actions)
+        self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
+        np.add.at(stats.action_counts, (self.seed_of_row, actions), 1)
+        ended = term | trunc
+        if learner.uses_memory:
+            self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
+            self.pending = ~ended
+            if mesh.any(ended.any()):  # the final state is never acted on: encode it
+                x_final = learner.guide_state(params, memory,
+                                              mesh.shard(self.streams(next_obs)))
+                self._store_guidance(params, aux["guide_x"], x_final, aux["guide_g"], ended,
+                                     stats)
+        for i in np.flatnonzero(ended):
+            stats.train_returns[i // self.k].append(float(finished[i]))
+        with self.timed("env_time"):
+            envs.reset_rows(np.flatnonzero(ended))
+        if ended.any():
+            self.replay.start(envs.obs, ended)
+
+    def _store_guidance(self, params, phi_tm1, phi_t, g_tm1, which: np.ndarray, stats) -> None:
+        r_i = self.mesh.local(self.learner.guidance(params, phi_tm1, phi_t, g_tm1)).reshape(-1)
+        self.replay.set_guidance(r_i, which)
+        stats.guidance_sum += self.envs.per_seed(np.where(which, r_i, 0.0))
+        stats.guidance_count += int(which.sum())
+
+    # --------------------------------------------------------------- resume
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able; the keys of a checkpoint's host record."""
+        local = lambda x: None if x is None else self.mesh.local(x).tolist()  # noqa: E731
+        return {"train_envs": self.envs.host_state(), "pending": self.pending.tolist(),
+                "prev_phi": local(self.prev_phi), "prev_g": local(self.prev_g)}
+
+    def load_state_dict(self, host: dict[str, Any]) -> None:
+        """Puts the environments and the carried state back (`EnvGroup.restore`)."""
+        self.envs.restore(host["train_envs"])
+        self.pending = np.asarray(host["pending"], bool)
+        if host["prev_phi"] is None:
+            self.prev_phi = self.prev_g = None
+            return
+        # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
+        S = len(self.envs) // self.k
+        as_f32 = lambda x: np.reshape(np.asarray(x, np.float32), (S, self.k, -1))  # noqa: E731
+        self.prev_phi, self.prev_g = self.mesh.shard((as_f32(host["prev_phi"]),
+                                                      as_f32(host["prev_g"])))

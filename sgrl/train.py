@@ -30,7 +30,7 @@ import numpy as np
 
 from sgrl import allocator, envs, parallel, seeding, subgoals
 from sgrl import learner as L
-from sgrl.actors import EnvGroup
+from sgrl.actors import Actor, EnvGroup
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, resolve
 from sgrl.evaluation import play_episodes
@@ -237,6 +237,65 @@ class EpochStats:
             self.refresh_changed = host["refresh_changed"]
 
 
+class BestModels:
+    """Each seed's best parameters so far, by mean evaluation return: the paper's tables
+    report the best model, so it is kept beside the latest one in every checkpoint.
+
+    `params` ([S]-stacked, on the learner's devices) goes into the checkpoint's arrays,
+    `state_dict()` into its host record.
+    """
+
+    def __init__(self, params, num_seeds: int):
+        self.params = jax.tree.map(jnp.copy, params)
+        self.returns = np.full(num_seeds, -np.inf)
+        self.epochs = np.full(num_seeds, -1)
+
+    def track(self, epoch: int, eval_returns: list[list[float]], params,
+              mesh: parallel.SeedMesh) -> None:
+        """Keeps `params` for every seed whose mean evaluation return beat its best."""
+        means = np.array([np.mean(r) for r in eval_returns])
+        better = means > self.returns
+        if mesh.any(better.any()):
+            self.params = _select_seeds(mesh.shard(better), params, self.params)
+            self.returns = np.where(better, means, self.returns)
+            self.epochs = np.where(better, epoch, self.epochs)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best_return": self.returns.tolist(), "best_epoch": self.epochs.tolist()}
+
+    def load_state_dict(self, params, host: dict[str, Any]) -> None:
+        self.params = params
+        self.returns = np.asarray(host["best_return"], float)
+        self.epochs = np.asarray(host["best_epoch"], int)
+
+
+class ExpertBatches:
+    """LfD's batches: the expert's (state, action) pairs, drawn by per-seed generators.
+
+    LfD trains on them only; the rest of a batch (rewards, the n-step fields) is 0.
+    """
+
+    def __init__(self, memory: subgoals.Memory, actions: np.ndarray, seeds: list[int]):
+        self.frames, self.pairs = np.asarray(memory.frames), np.asarray(memory.pairs)
+        self.actions = actions
+        self.rngs = [seeding.rng(s, seeding.EXPERT_BATCH) for s in seeds]
+
+    def sample(self, batch_size: int, n_step: int) -> L.Batch:
+        idx = np.stack([r.integers(len(self.pairs), size=batch_size) for r in self.rngs])
+        obs = self.frames[self.pairs[idx, 0]]
+        zeros = np.zeros(idx.shape + (n_step,), np.float32)
+        return L.Batch(obs=obs, action=self.actions[idx].astype(np.int32), obs_tp1=obs,
+                       rewards=zeros, guidance=zeros, terminated=zeros, truncated=zeros,
+                       obs_tpn=obs)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"expert_rng": [r.bit_generator.state for r in self.rngs]}
+
+    def load_state_dict(self, host: dict[str, Any]) -> None:
+        for r, state in zip(self.rngs, host["expert_rng"], strict=True):
+            r.bit_generator.state = state
+
+
 # ------------------------------------------------------------------------- the run
 class Run:
     """One training run of S seeds: its environments, buffers, learner and counters."""
@@ -254,19 +313,19 @@ class Run:
         # only these; the learner's arrays are global, sharded over the mesh.
         self.seeds = [self.all_seeds[i] for i in mesh.local_seeds]
         self.memory = mesh.put(memory, subgoals.seed_axes(memory))
-        self.expert_actions = expert_actions
+        self.expert = (None if expert_actions is None
+                       else ExpertBatches(memory, expert_actions, self.seeds))
         env_fn = env_fn or envs.factory(cfg.task, cfg.profile, cfg.timeout)
         self.k = k = cfg.envs_per_seed
-        self.seed_of_row = np.repeat(np.arange(len(self.seeds)), k)  # env row -> its seed
-        self.train_envs = EnvGroup(env_fn, self.seeds, seeding.TRAIN_ENVS, cfg.engine_timeout, k)
+        train_envs = EnvGroup(env_fn, self.seeds, seeding.TRAIN_ENVS, cfg.engine_timeout, k)
         # Evaluation plays on one environment per seed whatever k is: its episodes and
         # keys, and so the curves, do not depend on how training gathered experience.
         self.eval_envs = EnvGroup(env_fn, self.seeds, seeding.EVAL_ENVS, cfg.engine_timeout)
         # The same evaluation episodes at every epoch: curves measure the agent, not the draw.
         self.eval_seeds = [[int(r.integers(2**31 - 1)) for _ in range(cfg.eval_episodes)]
                            for r in self.eval_envs.rngs]
-        self.obs_shape = self.train_envs.obs.shape[1:]
-        self.lcfg = learner_config(cfg, int(self.train_envs.envs[0].action_space.n))
+        self.obs_shape = train_envs.obs.shape[1:]
+        self.lcfg = learner_config(cfg, int(train_envs.envs[0].action_space.n))
         self.learner = Learner(self.lcfg, self.memory, mesh)
         self.replay = Replay(len(self.seeds), cfg.replay_capacity, self.obs_shape, cfg.n_step,
                              self.seeds, k)
@@ -275,72 +334,22 @@ class Run:
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)
         state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
         self.state, self.act_keys, self.eval_keys = mesh.put((state, act_keys, eval_keys))
-        if self.expert_actions is not None:
-            self.expert_frames = np.asarray(memory.frames)
-            self.expert_pairs = np.asarray(memory.pairs)
-            self.expert_rngs = [seeding.rng(s, seeding.EXPERT_BATCH)
-                                for s in self.seeds]
+        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self.actor = Actor(train_envs, self.replay, self.learner, mesh, self.timed)
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
         self.t = 0  # environment steps per seed (of all its k environments)
         self.updates = 0
         self._new_epoch_accumulators()
-        # Environments whose last transition's guidance reward is not yet known:
-        self.pending = np.zeros(len(self.train_envs), bool)
-        self.prev_phi = self.prev_g = None
         self.stop_signal: int | None = None
-        # Each seed's best model so far (by mean evaluation return): the paper's tables
-        # report the best model, so it is kept beside the latest one in every checkpoint.
-        self.best_params = jax.tree.map(jnp.copy, self.state.params)
-        self.best_return = np.full(len(self.seeds), -np.inf)
-        self.best_epoch = np.full(len(self.seeds), -1)
-        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self.best = BestModels(self.state.params, len(self.seeds))
 
     def _new_epoch_accumulators(self) -> None:
         self.stats = EpochStats(len(self.seeds), self.lcfg.num_actions)
 
-    # ----------------------------------------------------------------- acting
-    def streams(self, rows: np.ndarray) -> np.ndarray:
-        """[S * k, ...] host rows -> [S, k, ...], the learner's layout."""
-        return rows.reshape(len(self.seeds), self.k, *rows.shape[1:])
-
     def act_step(self) -> None:
-        """One step of each of every seed's k environments, stored in the replay."""
-        cfg, envs_ = self.cfg, self.train_envs
-        eps = epsilon(cfg, self.t // cfg.steps_per_epoch)
-        with self.timed("act_time"):
-            actions, aux = self.learner.act(self.state.params, self.memory,
-                                            self.mesh.shard(self.streams(envs_.obs)),
-                                            self.act_keys, self.t, eps)
-            # (Conditions on seeds are agreed across processes: every process must launch
-            # the same jitted programs in the same order. With one process `any` is free.)
-            if self.learner.uses_memory and self.mesh.any(self.pending.any()):
-                self._store_guidance(self.prev_phi, aux["guide_x"], self.prev_g, self.pending)
-            actions = self.mesh.local(actions).reshape(-1)
-        with self.timed("env_time"):
-            next_obs, reward, term, trunc, finished = envs_.step(actions)
-        self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
-        np.add.at(self.stats.action_counts, (self.seed_of_row, actions), 1)
-        ended = term | trunc
-        if self.learner.uses_memory:
-            self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
-            self.pending = ~ended
-            if self.mesh.any(ended.any()):  # the final state is never acted on: encode it
-                x_final = self.learner.guide_state(self.state.params, self.memory,
-                                                   self.mesh.shard(self.streams(next_obs)))
-                self._store_guidance(aux["guide_x"], x_final, aux["guide_g"], ended)
-        for i in np.flatnonzero(ended):
-            self.stats.train_returns[i // self.k].append(float(finished[i]))
-        with self.timed("env_time"):
-            envs_.reset_rows(np.flatnonzero(ended))
-        if ended.any():
-            self.replay.start(envs_.obs, ended)
-
-    def _store_guidance(self, phi_tm1, phi_t, g_tm1, which: np.ndarray) -> None:
-        r_i = self.mesh.local(self.learner.guidance(self.state.params, phi_tm1, phi_t,
-                                                    g_tm1)).reshape(-1)
-        self.replay.set_guidance(r_i, which)
-        self.stats.guidance_sum += self.train_envs.per_seed(np.where(which, r_i, 0.0))
-        self.stats.guidance_count += int(which.sum())
+        """One step of each seed's k environments, stored in the replay (`Actor.step`)."""
+        eps = epsilon(self.cfg, self.t // self.cfg.steps_per_epoch)
+        self.actor.step(self.state.params, self.memory, self.act_keys, self.t, eps, self.stats)
 
     # --------------------------------------------------------------- learning
     def learn(self) -> None:
@@ -360,13 +369,18 @@ class Run:
         refresh_due = cfg.memory_refresh and self.updates % cfg.memory_refresh == 0
         if refresh_due and self.learner.uses_memory:
             self.refresh_memory()
-        batch = self._expert_batch() if self.expert_actions is not None else \
-            self.replay.sample(cfg.batch_size)
+        batch = (self.replay.sample(cfg.batch_size) if self.expert is None
+                 else self.expert.sample(cfg.batch_size, cfg.n_step))
         with self.timed("update_time"):
             self.state, metrics, finite = self.learner.update(self.state,
                                                               self.mesh.shard(batch),
                                                               self.memory)
-            finite = self.mesh.gather(finite)  # the host waits for the update here
+            # The host waits for the update here, and reads its metrics: the next act
+            # needs the updated parameters anyway, so reading them once per log would
+            # move this wait, not remove it. (All host work beside the timed blocks,
+            # `host_time`, was 1.4% of a basic dqn unit's epoch time and 1.3% of an ours
+            # unit's: results/study/basic/{dqn,ours}/seed0/metrics.jsonl.)
+            finite = self.mesh.gather(finite)
         self.updates += 1
         if not finite.all():
             self._non_finite(~finite)
@@ -425,16 +439,6 @@ class Run:
                        f"{self.checkpointer.directory}. Lower --lr, or pass --nan-policy skip "
                        "to skip such updates.")
 
-    def _expert_batch(self) -> L.Batch:
-        """LfD trains on the expert's (state, action) pairs only; the rest of the batch is 0."""
-        B, n = self.cfg.batch_size, self.cfg.n_step
-        idx = np.stack([r.integers(len(self.expert_pairs), size=B) for r in self.expert_rngs])
-        obs = self.expert_frames[self.expert_pairs[idx, 0]]
-        zeros = np.zeros(idx.shape + (n,), np.float32)
-        return L.Batch(obs=obs, action=self.expert_actions[idx].astype(np.int32), obs_tp1=obs,
-                       rewards=zeros, guidance=zeros, terminated=zeros, truncated=zeros,
-                       obs_tpn=obs)
-
     # ------------------------------------------------------------- evaluation
     def evaluate(self, epoch: int) -> list[list[float]]:
         """The same `eval_episodes` episodes per seed, played ε-greedily (eval_epsilon)."""
@@ -461,7 +465,8 @@ class Run:
         diagnostics = self.diagnostics()
         actions = stats.action_counts / np.maximum(1, stats.action_counts.sum(1, keepdims=True))
         env_steps = cfg.steps_per_epoch
-        train_restarts = self.train_envs.per_seed(self.train_envs.restarts)
+        train_envs = self.actor.envs
+        train_restarts = train_envs.per_seed(train_envs.restarts)
         lines = []
         for i, seed in enumerate(self.seeds):
             line = dict(task=cfg.task, agent=cfg.agent, seed=seed, epoch=epoch,
@@ -487,57 +492,41 @@ class Run:
 
     # ---------------------------------------------------------- checkpoints
     def save(self) -> None:
-        """Checkpoints everything that is not derivable from the config, at step `t`."""
-        host = {
-            "t": self.t, "updates": self.updates,
-            "train_envs": self.train_envs.host_state(),
-            "eval_restarts": self.eval_envs.restarts.tolist(),
-            "replay_rng": self.replay.rng_states(),
-            **self.stats.state_dict(),
-            "pending": self.pending.tolist(),
-            "prev_phi": None if self.prev_phi is None else self.mesh.local(self.prev_phi).tolist(),
-            "prev_g": None if self.prev_g is None else self.mesh.local(self.prev_g).tolist(),
-            "expert_rng": ([r.bit_generator.state for r in self.expert_rngs]
-                           if self.expert_actions is not None else None),
-        }
-        state = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
-                 "best_params": self.best_params}
-        host["best_return"] = self.best_return.tolist()
-        host["best_epoch"] = self.best_epoch.tolist()
+        """Checkpoints everything that is not derivable from the config, at step `t`: the
+        arrays of the learner, the memory cache, the best models and the replay, and a
+        host record that is the sum of its parts' `state_dict`s."""
+        host = {"t": self.t, "updates": self.updates, **self.actor.state_dict(),
+                "eval_restarts": self.eval_envs.restarts.tolist(),
+                "replay_rng": self.replay.rng_states(), **self.stats.state_dict(),
+                **self.best.state_dict(),
+                **(self.expert.state_dict() if self.expert is not None else {})}
         # One host record per process (its seeds); the replay goes in as global arrays, so
         # orbax writes each process's seeds from that process (its multi-host path).
         host = {"processes": self.mesh.gather_json(host)}
-        self.checkpointer.save(self.t, state, self.mesh.shard(self.replay.state_dict()), host)
+        self.checkpointer.save(self.t, self._arrays(), self.mesh.shard(self.replay.state_dict()),
+                               host)
+
+    def _arrays(self) -> dict[str, Any]:
+        return {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
+                "best_params": self.best.params}
 
     def restore(self) -> list[str]:
         """Loads the newest readable checkpoint; returns warnings about skipped ones."""
-        target = {"train": self.state, "cache": self.memory.cache, "mask": self.memory.mask,
-                  "best_params": self.best_params}
-        out = self.checkpointer.restore(target, self.mesh.shard(self.replay.state_dict()))
+        out = self.checkpointer.restore(self._arrays(), self.mesh.shard(self.replay.state_dict()))
         if out is None:
             return []
-        _, state, replay, host, warnings = out
+        _, arrays, replay, host, warnings = out
         host = _host_of_process(host, self.mesh)
-        replay = self.mesh.local(replay)
-        self.state, self.best_params = state["train"], state["best_params"]
-        self.best_return = np.asarray(host["best_return"], float)
-        self.best_epoch = np.asarray(host["best_epoch"], int)
-        self.memory = self.memory.replace(cache=state["cache"], mask=state["mask"])
-        self.replay.load_state_dict(replay, host["replay_rng"])
+        self.state = arrays["train"]
+        self.memory = self.memory.replace(cache=arrays["cache"], mask=arrays["mask"])
+        self.best.load_state_dict(arrays["best_params"], host)
+        self.replay.load_state_dict(self.mesh.local(replay), host["replay_rng"])
         self.t, self.updates = host["t"], host["updates"]
-        self.train_envs.restore(host["train_envs"])
+        self.actor.load_state_dict(host)
         self.eval_envs.restarts[:] = host["eval_restarts"]
         self.stats.load_state_dict(host)
-        self.pending = np.asarray(host["pending"], bool)
-        # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
-        as_f32 = lambda x: None if x is None else jnp.asarray(  # noqa: E731
-            np.reshape(x, (len(self.seeds), self.k, -1)), jnp.float32)
-        self.prev_phi, self.prev_g = as_f32(host["prev_phi"]), as_f32(host["prev_g"])
-        if self.prev_phi is not None:
-            self.prev_phi, self.prev_g = self.mesh.shard((self.prev_phi, self.prev_g))
-        if self.expert_actions is not None:
-            for r, s in zip(self.expert_rngs, host["expert_rng"], strict=True):
-                r.bit_generator.state = s
+        if self.expert is not None:
+            self.expert.load_state_dict(host)
         return warnings
 
     def stop_requested(self) -> bool:
@@ -546,19 +535,9 @@ class Run:
             self.stop_signal = signal.SIGTERM  # (another process was stopped)
         return self.stop_signal is not None
 
-    def track_best(self, epoch: int, eval_returns: list[list[float]]) -> None:
-        """Keeps each seed's parameters of its best evaluation so far."""
-        means = np.array([np.mean(r) for r in eval_returns])
-        better = means > self.best_return
-        if self.mesh.any(better.any()):
-            self.best_params = _select_seeds(self.mesh.shard(better), self.state.params,
-                                             self.best_params)
-            self.best_return = np.where(better, means, self.best_return)
-            self.best_epoch = np.where(better, epoch, self.best_epoch)
-
     def close(self) -> None:
         self.checkpointer.close()
-        self.train_envs.close()
+        self.actor.envs.close()
         self.eval_envs.close()
 
 
@@ -591,8 +570,7 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         if run.t == 0 and not run.replay.started.any():
-            run.train_envs.reset_all()
-            run.replay.start(run.train_envs.obs)
+            run.actor.start()
         spe, total = cfg.steps_per_epoch, cfg.epochs * cfg.steps_per_epoch
         log = MetricsLog(run.run_dir, resume_epoch=run.t // spe, write=primary)
         board = TensorBoard(run.run_dir, cfg.seeds, cfg.seed) if primary else None
@@ -646,7 +624,7 @@ def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: M
     cfg = run.cfg
     with run.timed("eval_time"):
         eval_returns = run.evaluate(epoch)
-    run.track_best(epoch, eval_returns)
+    run.best.track(epoch, eval_returns, run.state.params, run.mesh)
     now = time.perf_counter()
     lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
     lines = [line for part in run.mesh.gather_json(lines) for line in part]  # all seeds
