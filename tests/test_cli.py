@@ -106,12 +106,16 @@ def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_pa
     """`make <target> VAR=bad` ends in `error: …` (status 2 from the CLI), no traceback,
     and the run directory it would use is never created."""
     import os
+    import re
     import subprocess
 
     run = tmp_path / "run"
-    # Under `make test ARGS=...` the outer make's variables reach this one through
-    # MAKEFLAGS; the target must see only `var`.
-    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
+    # Under `make test ARGS=...` the outer make hands its command-line variables down
+    # (MAKEFLAGS, and the environment): the target must see only `var`, and the same
+    # install (PYTHON, EXTRAS).
+    run_vars = set(re.findall(r"^(\w+)\s*\?=", (ROOT / "Makefile").read_text(), re.M))
+    drop = run_vars - {"PYTHON", "EXTRAS"} | {"MAKEFLAGS", "MFLAGS", "MAKELEVEL"}
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     proc = subprocess.run(["make", "-s", target, var, f"RUN={run}"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
