@@ -39,7 +39,10 @@ class BuildKernels(build_ext):
         except importlib.metadata.PackageNotFoundError:
             raise CompileError("onednn-devel-cpu-gomp is not installed (it exists for "
                                "Linux x86-64 only)") from None
-        header = next(f for f in onednn.files if f.name == "dnnl.hpp" and "oneapi" in f.parts)
+        header = next((f for f in onednn.files or () if f.name == "dnnl.hpp"
+                       and "oneapi" in f.parts), None)
+        if header is None:  # (a StopIteration here would escape `optional` and fail pip)
+            raise CompileError(f"onednn-devel-cpu-gomp {onednn.version} has no oneapi/dnnl.hpp")
         include = Path(onednn.locate_file(header)).resolve().parents[2]
         ext.include_dirs.append(str(include))
         ext.library_dirs.append(str(include.parent / "lib"))

@@ -337,7 +337,7 @@ class Actor:
                 self._store_guidance(params, aux["guide_x"], x_final, aux["guide_g"], ended,
                                      stats)
         for i in np.flatnonzero(ended):
-            stats.train_returns[i // self.k].append(float(finished[i]))
+            stats.train_returns[self.seed_of_row[i]].append(float(finished[i]))
         with self.timed("env_time"):
             envs.reset_rows(np.flatnonzero(ended))
         if ended.any():
