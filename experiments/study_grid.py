@@ -54,6 +54,10 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                "guidance_scale": "reward", "beta": 0.33},
                       "a control for beyond-pixel-guidance: its mean bonus per step "
                       "(β · mean r^i = 0.5 · 0.66 on basic) with no expert information"),
+    "beyond-idm": ("beyond-idm", {},
+                   "beyond the paper: dqn, and the expert's states labelled with actions by "
+                   "an inverse-dynamics model of the agent's own steps, imitated by DQfD's "
+                   "large-margin loss (no memory, no sub-goals, no expert actions)"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

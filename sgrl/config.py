@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sgrl.kernels import BACKENDS
-from sgrl.learner import GUIDANCE_SCALES, GUIDANCE_SPACES, SUBGOALS, TPG_RETURNS, Method
+from sgrl.learner import GUIDANCE_SCALES, GUIDANCE_SPACES, IMITATIONS, SUBGOALS, TPG_RETURNS, Method
 from sgrl.subgoals import SIMILARITIES
 
 # Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
@@ -32,6 +32,9 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     # reward's units (the study's arm of the same name).
     "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
                                        "guidance_scale": "reward"}),
+    # DQN and the expert's states labelled by an inverse-dynamics model of the agent's
+    # own transitions (`sgrl.learner.Method.imitation`; no memory, no sub-goals).
+    "beyond-idm": ("dqn", {"imitation": "idm"}),
 }
 AGENTS = tuple(AGENT_TABLE)
 PRESETS = ("paper", "cpu", "smoke")
@@ -63,8 +66,9 @@ class Config(Method):
     """Environment settings: `paper` (gym-doom 2017) or `vizdoom` (stock scenario files)."""
     agent: str = "ours"
     """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped),
-    or beyond the paper: beyond-pixels (similarity = pixels) and beyond-pixel-guidance (and
-    guidance_space = pixels, guidance_scale = reward)."""
+    or beyond the paper: beyond-pixels (similarity = pixels), beyond-pixel-guidance (and
+    guidance_space = pixels, guidance_scale = reward) and beyond-idm (dqn with
+    imitation = idm)."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
@@ -228,6 +232,11 @@ def _check(cfg: Config) -> None:
         (min(cfg.hidden, cfg.key_dim, cfg.value_dim) >= 1, "hidden/key_dim/value_dim",
          "must be >= 1"),
         (cfg.tpg_weight >= 0, "tpg_weight", "must be >= 0"),
+        (cfg.imitation in IMITATIONS, "imitation", f"must be one of {IMITATIONS}"),
+        (cfg.imitation == "none" or learner_agent(cfg.agent) == "dqn", "imitation",
+         f"{cfg.imitation!r} needs the dqn learner (--agent beyond-idm, or dqn)"),
+        (cfg.imitation_weight >= 0, "imitation_weight", "must be >= 0"),
+        (cfg.margin >= 0, "margin", "must be >= 0"),
         (cfg.huber_delta is None or cfg.huber_delta > 0, "huber_delta",
          "must be > 0 (or None for the squared loss)"),
         (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),

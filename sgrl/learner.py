@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from sgrl import losses, networks, subgoals
-from sgrl.networks import DQNHead, Encoder, FactorizedQ, PolicyHead
+from sgrl.networks import DQNHead, Encoder, FactorizedQ, InverseDynamics, PolicyHead
 from sgrl.subgoals import Memory
 
 AGENTS = ("ours", "dqn", "lfd")
@@ -44,8 +44,9 @@ TPG_RETURNS = ("nstep", "task")
 GUIDANCE_SCALES = ("fixed", "reward")
 SUBGOALS = ("extract", "constant")
 GUIDANCE_SPACES = ("features", "pixels", "constant")
+IMITATIONS = ("none", "idm")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
-           "g_norm", "g_zero_frac", "grad_norm")
+           "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
 
 sg = jax.lax.stop_gradient
@@ -132,6 +133,16 @@ class Method:
     """Use R_t − max_a Q(s_t, a) (an advantage) instead of R_t in the TPG loss."""
     huber_delta: float | None = 1.0
     """Huber δ of the TD loss; None gives the squared loss."""
+    imitation: str = "none"
+    """Beyond the paper (``IMITATIONS``): "none" (the paper), or "idm", for the dqn
+    learner only (agent ``beyond-idm``): an inverse-dynamics model, trained on the agent's
+    own transitions (s_t, a_t, s_{t+1}), labels expert pairs (ŝ, ŝ') drawn from the memory
+    with the action that most likely joined them, and DQfD's large-margin loss pulls Q's
+    greedy action on ŝ towards that label. The expert's actions are never read."""
+    imitation_weight: float = 1.0
+    """λ of the large-margin loss on the labelled expert states ("idm")."""
+    margin: float = 0.8
+    """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
 
 
 SEED_VMAPS = ("map", "loop", "batched")
@@ -220,7 +231,7 @@ class TrainState:
     target_params: Any
     opt_state: Any
     step: jax.Array  # i32[]
-    key: jax.Array  # reserved for stochastic losses; update does not consume it
+    key: jax.Array  # for stochastic losses: fold_in(key, step) draws; never split or advanced
     hparams: dict  # traced per-seed scalars: gamma, beta, target_period, tpg_weight
 
 
@@ -269,6 +280,8 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
             k_ext, cfg.hidden, cfg.key_dim, cfg.value_dim)
     else:
         params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
+    if cfg.imitation == "idm":  # (dqn has no extractor: k_ext is free; dqn's init unchanged)
+        params["idm"] = InverseDynamics(cfg.num_actions, cfg.hidden).init(k_ext, phi, phi)
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -361,15 +374,45 @@ def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: Lea
 
 
 def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
-    del memory
     enc, head, tp = encoder(cfg), _head(cfg), state.target_params
-    q_t = head.apply(params["q"], enc.apply(params["encoder"], batch.obs))  # [B, A]
+    phi_t = enc.apply(params["encoder"], batch.obs)
+    q_t = head.apply(params["q"], phi_t)  # [B, A]
     q_tpn = head.apply(tp["q"], enc.apply(tp["encoder"], batch.obs_tpn))
     target = _targets(cfg, state.hparams, batch, q_tpn, 0.0)  # no guidance for DQN
     td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
-    loss = jnp.mean(td)
-    return loss, _metrics(loss=loss, td_loss=loss, q_mean=jnp.mean(q_t),
-                          target_mean=jnp.mean(target))
+    loss, extra = jnp.mean(td), {}
+    if cfg.imitation == "idm":
+        extra = _idm_imitation(params, state, batch, memory, cfg, phi_t)
+        loss = loss + extra["idm_loss"] + cfg.imitation_weight * extra["margin_loss"]
+    return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
+                          target_mean=jnp.mean(target), **extra)
+
+
+def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
+                   cfg: LearnerConfig, phi_t):
+    """``imitation="idm"``: the inverse-dynamics loss on the agent's own transitions, and
+    the large-margin loss on expert states labelled by that model.
+
+    The expert pairs are drawn inside the update, uniformly over the memory's allowed
+    pairs, with ``fold_in(state.key, state.step)``: a function of the seed and the step.
+    Gradients: the inverse-dynamics loss reaches φ and its head; the labels are
+    constants; the margin loss reaches φ and the Q head.
+    """
+    enc, head, idm = encoder(cfg), _head(cfg), InverseDynamics(cfg.num_actions, cfg.hidden)
+    phi_tp1 = enc.apply(params["encoder"], batch.obs_tp1)
+    logits = idm.apply(params["idm"], phi_t, phi_tp1)  # [B, A]
+    idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
+    key = jax.random.fold_in(state.key, state.step)
+    idx = jax.random.categorical(key, jnp.where(memory.mask, 0.0, -jnp.inf),
+                                 shape=(batch.obs.shape[0],))
+    pairs = memory.pairs[idx]  # [B, 2]
+    phi_e = enc.apply(params["encoder"], memory.frames[pairs[:, 0]])
+    phi_e1 = enc.apply(sg(params["encoder"]), memory.frames[pairs[:, 1]])
+    label = jnp.argmax(sg(idm.apply(params["idm"], sg(phi_e), phi_e1)), -1).astype(jnp.int32)
+    q_e = head.apply(params["q"], phi_e)
+    margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, cfg.margin)
+    return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin),
+                idm_acc=jnp.mean(jnp.argmax(logits, -1) == batch.action))
 
 
 def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
@@ -390,6 +433,9 @@ def make_loss(cfg: LearnerConfig):
     """
     if cfg.agent not in AGENTS:
         raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
+    if cfg.imitation not in IMITATIONS or (cfg.imitation != "none" and cfg.agent != "dqn"):
+        raise ValueError(f"imitation must be one of {IMITATIONS}, and 'idm' needs the dqn "
+                         f"learner; got {cfg.imitation!r} with {cfg.agent!r}")
     return partial(_LOSSES[cfg.agent], cfg=cfg)
 
 

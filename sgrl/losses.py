@@ -137,3 +137,20 @@ def bc_loss(logits_tm1: jax.Array, a_tm1: jax.Array) -> jax.Array:
     chex.assert_rank([logits_tm1, a_tm1], [1, 0])
     chex.assert_type([logits_tm1, a_tm1], [float, int])
     return -jax.nn.log_softmax(logits_tm1)[a_tm1]
+
+
+def large_margin_loss(q_tm1: jax.Array, a_tm1: jax.Array, margin: float) -> jax.Array:
+    """DQfD's supervised loss: max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), l = margin · [a ≠ a_E].
+
+    Args:
+      q_tm1: f32[A], Q of a demonstrated state.
+      a_tm1: i32[], the action demonstrated (or, for ``imitation="idm"``, inferred) there.
+      margin: how far above the other actions' Q the demonstrated one is pushed.
+
+    Returns:
+      f32[], 0 once a_E leads every other action by the margin.
+    """
+    chex.assert_rank([q_tm1, a_tm1], [1, 0])
+    chex.assert_type([q_tm1, a_tm1], [float, int])
+    penalty = margin * (jnp.arange(q_tm1.shape[0]) != a_tm1)
+    return jnp.max(q_tm1 + penalty) - q_tm1[a_tm1]

@@ -118,6 +118,19 @@ class DQNHead(nn.Module):
         return nn.Dense(self.num_actions)(phi)
 
 
+class InverseDynamics(nn.Module):
+    """Beyond the paper: p(a | s, s') from φ(s) and φ(s'), f32[B, H] × 2 → logits f32[B, A]
+    (``imitation="idm"``: it labels the expert's state pairs with actions)."""
+
+    num_actions: int
+    hidden: int = 64
+
+    @nn.compact
+    def __call__(self, phi: jax.Array, phi_next: jax.Array) -> jax.Array:
+        x = jnp.concatenate([phi, phi_next - phi], axis=-1)
+        return nn.Dense(self.num_actions)(nn.relu(nn.Dense(self.hidden)(x)))
+
+
 class PolicyHead(nn.Module):
     """Softmax policy μ(a|s) for LfD and self-teaching: f32[B, H] → logits f32[B, A]."""
 

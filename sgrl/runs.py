@@ -53,10 +53,11 @@ def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
 def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
     """The [S]-seeded expert memory, and the expert's actions for `lfd` (else None).
 
-    `dqn` reads no expert data: it gets a one-pair, fully masked memory.
+    `dqn` reads no expert data (unless `imitation` asks for the expert's states): it gets a
+    one-pair, fully masked memory.
     """
     S = len(seeds)
-    if cfg.agent == "dqn":
+    if learner_agent(cfg.agent) == "dqn" and cfg.imitation == "none":
         memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
                                       mask=np.zeros(1, bool), hidden=cfg.hidden)
         return subgoals.broadcast_seeds(memory, S), None
