@@ -388,6 +388,13 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
                           target_mean=jnp.mean(target), **extra)
 
 
+def draw_expert_pairs(key: jax.Array, memory: Memory, n: int) -> jax.Array:
+    """``n`` expert pairs i32[n, 2] (frame indices), uniform over the pairs ``memory.mask``
+    allows (a single-seed memory), with replacement."""
+    idx = jax.random.categorical(key, jnp.where(memory.mask, 0.0, -jnp.inf), shape=(n,))
+    return memory.pairs[idx]
+
+
 def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
                    cfg: LearnerConfig, phi_t):
     """``imitation="idm"``: the inverse-dynamics loss on the agent's own transitions, and
@@ -402,10 +409,8 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     phi_tp1 = enc.apply(params["encoder"], batch.obs_tp1)
     logits = idm.apply(params["idm"], phi_t, phi_tp1)  # [B, A]
     idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
-    key = jax.random.fold_in(state.key, state.step)
-    idx = jax.random.categorical(key, jnp.where(memory.mask, 0.0, -jnp.inf),
-                                 shape=(batch.obs.shape[0],))
-    pairs = memory.pairs[idx]  # [B, 2]
+    pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
+                              batch.obs.shape[0])
     phi_e = enc.apply(params["encoder"], memory.frames[pairs[:, 0]])
     phi_e1 = enc.apply(sg(params["encoder"]), memory.frames[pairs[:, 1]])
     label = jnp.argmax(sg(idm.apply(params["idm"], sg(phi_e), phi_e1)), -1).astype(jnp.int32)

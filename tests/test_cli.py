@@ -142,7 +142,8 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     assert l_fields - backend == set(LEARNER_FIELDS) == method | {"lr", "target_period"}
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,
-                top_k=3, guidance_scale="reward", beta=0.1, guidance_space="pixels")
+                top_k=3, guidance_scale="reward", beta=0.1, guidance_space="pixels",
+                imitation_weight=0.5, margin=0.4)
     lcfg = learner_config(resolve(dataclasses.replace(preset("smoke"), **over)), 4)
     assert {k: getattr(lcfg, k) for k in over} == over
     with pytest.raises(ConfigError, match="--similarity must be one of"):
@@ -178,3 +179,6 @@ def test_an_agent_is_one_entry_of_the_agent_table():
         assert all(getattr(cfg, k) == v for k, v in fixed.items()), agent
     assert resolve(Config(agent="beyond-pixels")).similarity == "pixels"
     assert resolve(Config(agent="ours", beta=0.3)).beta == 0.3
+    assert resolve(Config(agent="beyond-idm")).imitation == "idm"
+    with pytest.raises(ConfigError, match="--imitation 'idm' needs the dqn learner"):
+        resolve(Config(agent="ours", imitation="idm"))

@@ -378,3 +378,86 @@ def test_pixel_similarity_chooses_the_expert_states_nearest_the_frame(memory):
         subgoals.extract(init(jax.random.key(5), CFG, SHAPE).params["extractor"],
                          jnp.ones((CFG.hidden,)), subgoals.make_memory(frames, [[0, 1]] * 5),
                          5, similarity="pixels", obs=jnp.asarray(frames[0]))
+
+
+IDM = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
+                    imitation="idm", backend=kernels.backend())
+
+
+def test_imitation_gradient_routing_and_metrics(memory):
+    """idm: the inverse-dynamics loss trains φ and its head, the margin loss φ and Q; the
+    labels are constants (the margin loss never reaches the inverse-dynamics head)."""
+    state = init(jax.random.key(21), IDM, SHAPE)
+    assert set(state.params) == {"encoder", "q", "idm"}
+    loss = learner.make_loss(IDM)
+    batch = make_batch(np.random.default_rng(21))
+
+    def grad_of(params, term):
+        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
+    idm, margin, td = jax.jit(lambda p: [grad_of(p, t) for t in
+                                         ("idm_loss", "margin_loss", "td_loss")])(state.params)
+    assert _leaves_zero(idm["q"]) and not _leaves_zero(idm["idm"])
+    assert not _leaves_zero(idm["encoder"])
+    assert _leaves_zero(margin["idm"]), "the labels must carry no gradient"
+    assert not _leaves_zero(margin["q"]) and not _leaves_zero(margin["encoder"])
+    assert _leaves_zero(td["idm"])
+    new, metrics = jax.jit(learner.make_update(IDM))(state, batch, memory)
+    assert set(metrics) == set(learner.METRICS)
+    chex.assert_tree_all_finite((new.params, metrics))
+    assert float(metrics["idm_loss"]) > 0 and 0.0 <= float(metrics["idm_acc"]) <= 1.0
+    # The dqn learner without imitation has no such head.
+    assert "idm" not in init(jax.random.key(21), dataclasses.replace(IDM, imitation="none"),
+                             SHAPE).params
+
+
+def test_expert_pairs_are_drawn_from_the_allowed_pairs_by_key(memory):
+    mem = memory.replace(mask=jnp.zeros_like(memory.mask).at[jnp.array([3, 7])].set(True))
+    draw = jax.jit(learner.draw_expert_pairs, static_argnums=2)
+    pairs = np.asarray(draw(jax.random.key(5), mem, 200))  # (a key is used once: fresh ones)
+    assert {tuple(p) for p in pairs} == {tuple(np.asarray(mem.pairs[i])) for i in (3, 7)}
+    np.testing.assert_array_equal(pairs, draw(jax.random.key(5), mem, 200))
+    assert not np.array_equal(pairs, draw(jax.random.fold_in(jax.random.key(5), 1), mem, 200))
+
+
+def test_imitation_must_be_known_and_needs_the_dqn_learner():
+    with pytest.raises(ValueError, match="imitation"):
+        learner.make_loss(dataclasses.replace(IDM, imitation="bc"))
+    with pytest.raises(ValueError, match="dqn"):
+        learner.make_loss(dataclasses.replace(CFG, imitation="idm"))
+
+
+def _shift_problem(rng, n, actions=None):
+    """A bright column at x ∈ [2, W−3]; action 0 moves it 2 left, 1 moves it 2 right, 2 keeps
+    it. Returns frames before and after, and the actions (random unless given)."""
+    W = SHAPE[1]
+    x = rng.integers(2, W - 2, n)
+    a = rng.integers(0, A, n) if actions is None else actions(x)
+    x1 = np.clip(x + np.where(a == 0, -2, np.where(a == 1, 2, 0)), 0, W - 1)
+
+    def frames(col):
+        f = np.full((n, *SHAPE), 20, np.uint8)
+        f[np.arange(n), :, col, 0] = 230
+        return f
+    return frames(x), frames(x1), a.astype(np.int32)
+
+
+def test_learning_check_idm_labels_the_experts_states_and_q_imitates_them():
+    """No reward at all: Q's greedy action on the expert's states comes to match the
+    expert's (never read) actions through the inverse-dynamics labels alone."""
+    rng = np.random.default_rng(22)
+    toward_centre = lambda x: np.where(x < SHAPE[1] // 2, 1, 0)  # noqa: E731
+    s, s1, a_expert = _shift_problem(rng, 40, toward_centre)
+    mem = subgoals.make_memory(np.concatenate([s, s1]),
+                               np.stack([np.arange(40), np.arange(40, 80)], 1))
+    state = init(jax.random.key(22), IDM, SHAPE)
+    update = jax.jit(learner.make_update(IDM))
+    zeros = np.zeros((B, N_STEP), np.float32)
+    for _ in range(400):
+        obs, obs1, a = _shift_problem(rng, B)
+        state, metrics = update(state, Batch(obs, a, obs1, zeros, zeros, zeros + 1.0, zeros,
+                                             obs1), mem)
+    assert float(metrics["idm_acc"]) >= 0.75
+    enc, head = learner.encoder(IDM), learner._head(IDM)
+    q = head.apply(state.params["q"], enc.apply(state.params["encoder"], s))
+    agree = float(np.mean(np.asarray(jnp.argmax(q, -1)) == a_expert))
+    assert agree >= 0.9, f"greedy Q matches the expert's actions on {agree:.0%} of its states"

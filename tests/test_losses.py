@@ -150,3 +150,19 @@ class BCLossTest(chex.TestCase):
         expected = -np.log(np.exp(2.0) / np.exp([1.0, 2.0, 3.0]).sum())
         chex.assert_trees_all_close(self.variant(losses.bc_loss)(logits, jnp.int32(1)),
                                     expected, rtol=1e-6)
+
+
+class LargeMarginLossTest(chex.TestCase):
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_hand_computed(self):
+        q = jnp.array([1.0, 2.0, 3.0])
+        loss = self.variant(losses.large_margin_loss)
+        # a_E leads by more than the margin: nothing to push; else the margin-augmented gap.
+        chex.assert_trees_all_close(loss(q, jnp.int32(2), 0.8), 0.0)
+        chex.assert_trees_all_close(loss(q, jnp.int32(0), 0.8), 3.8 - 1.0, rtol=1e-6)
+        chex.assert_trees_all_close(loss(q, jnp.int32(2), 1.5), 3.5 - 3.0, rtol=1e-6)
+
+    def test_gradient_lowers_the_leader_and_raises_the_demonstrated(self):
+        grad = jax.grad(losses.large_margin_loss)(jnp.array([1.0, 2.0, 3.0]), jnp.int32(0), 0.8)
+        chex.assert_trees_all_close(grad, jnp.array([-1.0, 0.0, 1.0]))
