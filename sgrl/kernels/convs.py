@@ -42,6 +42,24 @@ POOL_WINDOW = 3
 POOL_STRIDE = 2
 
 
+def _has_avx512() -> bool:
+    """Whether this CPU has AVX-512F (read from /proc/cpuinfo; False where it cannot be)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " avx512f" in line for line in f)
+    except OSError:
+        return False
+
+
+FUSE_FIRST_BLOCK = _has_avx512()
+"""Whether "onednn" fuses the one-channel first block with its pool (``dnn_conv1_pool``).
+The fused kernel holds 16 accumulators of 16 floats: one register each with AVX-512;
+with AVX2 each takes two of the 16 registers and they spill. On a 2-core AMD EPYC with
+AVX2 it took 136 ms forward and 362 ms backward at batch 64 (``dqn`` update 560 ms),
+where oneDNN's convolution and the native pool run the same block in a fraction of that
+(update 188 ms with XLA's pool): without AVX-512 the first block is those."""
+
+
 def _same_pads(k: int) -> tuple[int, int]:
     """SAME padding of a stride-1 kernel of size ``k`` (low, high), as lax computes it."""
     return (k - 1) // 2, k - 1 - (k - 1) // 2
@@ -558,7 +576,7 @@ def _make_block(impl: str, conv_math: str) -> Callable:
             # layout.
             return pool_bias_relu(seed_conv(space_to_depth(x), s2d_kernel(kernel)), bias, True)
         if (conv == "onednn" and pool == "native" and x.dtype == jnp.float32
-                and native.conv1_pool_ok(x.shape, kernel.shape)):
+                and FUSE_FIRST_BLOCK and native.conv1_pool_ok(x.shape, kernel.shape)):
             # The one-channel first layer fused with its pool (bf16 math is a no-op
             # there, below).
             return dnn_conv1_pool(x, kernel, bias)
