@@ -400,17 +400,18 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     """``imitation="idm"``: the inverse-dynamics loss on the agent's own transitions, and
     the large-margin loss on expert states labelled by that model.
 
-    The expert pairs are drawn inside the update, uniformly over the memory's allowed
-    pairs, with ``fold_in(state.key, state.step)``: a function of the seed and the step.
-    Gradients: the inverse-dynamics loss reaches φ and its head; the labels are
-    constants; the margin loss reaches φ and the Q head.
+    The expert pairs, half a batch, are drawn inside the update, uniformly over the
+    memory's allowed pairs, with ``fold_in(state.key, state.step)``: a function of the
+    seed and the step. Gradients: the inverse-dynamics loss reaches its head and φ
+    through φ(s_t) (φ(s_{t+1}), like the TPG direction, runs undifferentiated); the
+    labels are constants; the margin loss reaches φ and the Q head.
     """
     enc, head, idm = encoder(cfg), _head(cfg), InverseDynamics(cfg.num_actions, cfg.hidden)
-    phi_tp1 = enc.apply(params["encoder"], batch.obs_tp1)
+    phi_tp1 = enc.apply(sg(params["encoder"]), batch.obs_tp1)
     logits = idm.apply(params["idm"], phi_t, phi_tp1)  # [B, A]
     idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
-                              batch.obs.shape[0])
+                              max(1, batch.obs.shape[0] // 2))
     phi_e = enc.apply(params["encoder"], memory.frames[pairs[:, 0]])
     phi_e1 = enc.apply(sg(params["encoder"]), memory.frames[pairs[:, 1]])
     label = jnp.argmax(sg(idm.apply(params["idm"], sg(phi_e), phi_e1)), -1).astype(jnp.int32)
