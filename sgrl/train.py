@@ -554,7 +554,11 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
         `cfg.task`'s Discrete actions. None: `sgrl.envs.factory(cfg.task, cfg.profile,
         cfg.timeout)`, ViZDoom. A custom `env_fn` is not recorded in `config.json`:
         resuming such a run needs the same `env_fn` again.
-      progress_fn: optional `progress_fn(epoch, lines)` called after each epoch.
+      progress_fn: `progress_fn(epoch, lines)`, called after each epoch with that epoch's
+        metrics lines (one per seed; every line so far is in `metrics.jsonl`). None:
+        `EpochReport`, which writes TensorBoard events and `curves.png` and prints a
+        line per epoch (on the first process of a multi-process run). A callable of
+        your own replaces it; `EpochReport(cfg, run_dir)` can be called from it.
 
     Returns:
       (params with a leading [S] axis, every metrics line of the run).
@@ -563,7 +567,7 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
 
     parallel.initialize()  # (before any JAX computation, when the environment asks for it)
     cfg = resolve(cfg, backend=parallel.backend())
-    run = Run(cfg, env_fn)
+    run, report = Run(cfg, env_fn), None
     primary = run.mesh.primary
     try:
         warnings = run.restore() if run.resume else []
@@ -573,7 +577,8 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
             run.actor.start()
         spe, total = cfg.steps_per_epoch, cfg.epochs * cfg.steps_per_epoch
         log = MetricsLog(run.run_dir, resume_epoch=run.t // spe, write=primary)
-        board = TensorBoard(run.run_dir, cfg.seeds, cfg.seed) if primary else None
+        if progress_fn is None and primary:
+            progress_fn = report = EpochReport(cfg, run.run_dir, log.lines)
         print(f"sgrl: {cfg.agent} on {cfg.task} ({cfg.profile}), {cfg.seeds} seed(s) on "
               f"{run.mesh.describe()}, preset {cfg.preset} -> {run.run_dir}"
               + (f" (resuming at step {run.t})" if run.t else ""))
@@ -599,7 +604,7 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
                 bar.update(task, completed=run.t)
                 if run.t % spe:
                     continue
-                lines = _finish_epoch(run, epoch, epoch_start, start, log, board)
+                lines = _finish_epoch(run, epoch, epoch_start, start, log)
                 if progress_fn is not None:
                     progress_fn(epoch, lines)
                 bar.update(task, description=f"epoch {epoch + 1} eval "
@@ -607,8 +612,6 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
                 if (epoch + 1) % cfg.checkpoint_every == 0 or run.t == total:
                     run.save()
         _restore_signals(handlers)
-        if board is not None:
-            board.close()
         print(f"sgrl: {_memory_report(len(run.seeds))}")
         if run.stop_signal is not None:
             if run.t not in run.checkpointer.steps():  # (a stop right after an epoch's save)
@@ -616,12 +619,14 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
             raise Stopped(run.stop_signal, run.t)
         return run.state.params, log.lines
     finally:
+        if report is not None:
+            report.close()
         run.close()
 
 
-def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: MetricsLog,
-                  board: TensorBoard) -> list[dict[str, Any]]:
-    cfg = run.cfg
+def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float,
+                  log: MetricsLog) -> list[dict[str, Any]]:
+    """Evaluates, tracks the best models and writes the epoch's lines to metrics.jsonl."""
     with run.timed("eval_time"):
         eval_returns = run.evaluate(epoch)
     run.best.track(epoch, eval_returns, run.state.params, run.mesh)
@@ -631,16 +636,40 @@ def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float, log: M
     run._new_epoch_accumulators()
     run.timers = dict.fromkeys(TIMERS, 0.0)
     log.write(lines)
-    if board is None:  # (one process writes the run's files)
-        return lines
-    board.write(lines)
-    if cfg.plot:
-        plot_curves(log.lines, run.run_dir / "curves.png", f"{cfg.task} ({cfg.profile})")
-    mean = np.mean([m["eval_return_mean"] for m in lines])
-    print(f"epoch {epoch + 1}/{cfg.epochs}: eval return {mean:.2f} (mean of "
-          f"{cfg.seeds} seed(s)), eps {lines[0]['epsilon']:.3f}, "
-          f"{lines[0]['env_steps_per_s']:.0f} env steps/s", flush=True)
     return lines
+
+
+class EpochReport:
+    """`train`'s default `progress_fn`: TensorBoard events (`tb/`), `curves.png` (when
+    `cfg.plot`) and one printed line per epoch.
+
+    Args:
+      cfg: the run's resolved config; run_dir: where it writes.
+      history: every metrics line so far, kept up to date by the caller (the plot reads
+        it); None reads `run_dir/metrics.jsonl` at each epoch instead.
+    """
+
+    def __init__(self, cfg: Config, run_dir: str | os.PathLike,
+                 history: list[dict[str, Any]] | None = None):
+        self.cfg, self.run_dir, self.history = cfg, Path(run_dir), history
+        self.board = TensorBoard(self.run_dir, cfg.seeds, cfg.seed)
+
+    def __call__(self, epoch: int, lines: list[dict[str, Any]]) -> None:
+        cfg = self.cfg
+        self.board.write(lines)
+        if cfg.plot:
+            history = self.history
+            if history is None:
+                history = [json.loads(x) for x in
+                           (self.run_dir / "metrics.jsonl").read_text().splitlines()]
+            plot_curves(history, self.run_dir / "curves.png", f"{cfg.task} ({cfg.profile})")
+        mean = np.mean([m["eval_return_mean"] for m in lines])
+        print(f"epoch {epoch + 1}/{cfg.epochs}: eval return {mean:.2f} (mean of "
+              f"{cfg.seeds} seed(s)), eps {lines[0]['epsilon']:.3f}, "
+              f"{lines[0]['env_steps_per_s']:.0f} env steps/s", flush=True)
+
+    def close(self) -> None:
+        self.board.close()
 
 
 def _memory_report(num_seeds: int) -> str:
