@@ -207,13 +207,23 @@ def test_fused_first_block_and_its_vjp_equal_lax_conv_then_flax_pool(b, h, w, k,
     assert "sgrl_conv1_pool_infer" in infer and "sgrl_conv1_pool_fwd" not in infer
 
 
-def test_the_encoder_runs_its_first_block_fused_and_the_others_unfused():
+def test_the_encoder_runs_its_first_block_fused_and_the_others_unfused(monkeypatch):
     enc = networks.Encoder(block=convs.make_block("onednn"))
     obs = jnp.zeros((2, 80, 80, 1), jnp.uint8)
     params = enc.init(jax.random.key(0), obs)
+    monkeypatch.setattr(convs, "FUSE_FIRST_BLOCK", True)
     hlo = jax.jit(enc.apply).lower(params, obs).as_text()
     assert hlo.count('@sgrl_conv1_pool_infer(') == 1
     assert hlo.count('@sgrl_onednn_conv_fwd(') == 2 and hlo.count('@sgrl_pool_infer(') == 2
+    # Without AVX-512 (convs.FUSE_FIRST_BLOCK) the first block is unfused too.
+    monkeypatch.setattr(convs, "FUSE_FIRST_BLOCK", False)
+    hlo = jax.jit(enc.apply).lower(params, obs).as_text()
+    assert "sgrl_conv1_pool" not in hlo
+    assert hlo.count('@sgrl_onednn_conv_fwd(') == 3 and hlo.count('@sgrl_pool_infer(') == 3
+    frames = jax.random.randint(jax.random.key(2), (2, 80, 80, 1), 0, 256).astype(jnp.uint8)
+    np.testing.assert_allclose(jax.jit(enc.apply)(params, frames), networks.Encoder().apply(
+        params, frames), rtol=1e-4, atol=1e-5)
+    monkeypatch.setattr(convs, "FUSE_FIRST_BLOCK", True)
     # A first layer the fused kernel does not take (F = 8) runs unfused, and equally.
     enc8 = networks.Encoder(block=convs.make_block("onednn"), channels=(8, 32, 64))
     params8 = enc8.init(jax.random.key(0), obs)
