@@ -270,12 +270,14 @@ class Actor:
     """Acting for this process's seeds: one step of each seed's k training environments,
     stored in the replay, and the state that acting carries from one step to the next.
 
-    A memory agent's guidance reward r^i of a transition needs φ of the state the
-    transition arrives in, which the next step's act call encodes: the actor carries
-    the previous step's φ and g (`prev_phi`, `prev_g`, [S, k, ...] on the learner's
-    devices) and which environments still wait for theirs (`pending`), and writes r^i
-    into the replay once it is known. A final state is never acted on, so it is
-    encoded at once (`learner.guide_state`).
+    Each transition is written to the replay once, complete. A memory agent's guidance
+    reward r^i of a transition needs the state the transition arrives in, in the guidance
+    reward's space, which the next step's act call computes: the actor holds such a
+    transition (its action and reward, `pending`) with the previous step's φ and g
+    (`prev_phi`, `prev_g`, [S, k, ...] on the learner's devices) and writes it once that
+    call has returned. A final state is never acted on, so it is encoded at once
+    (`learner.guide_state`) and the episode's last transition is written in its own step.
+    Agents without guidance write every transition in the step that makes it.
 
     Args:
       envs: the training environments (`EnvGroup`, k = `envs.streams` per seed).
@@ -291,8 +293,11 @@ class Actor:
         self.envs, self.replay, self.learner, self.mesh = envs, replay, learner, mesh
         self.timed = timed
         self.k = envs.streams
-        self.seed_of_row = np.repeat(np.arange(len(envs) // self.k), self.k)
-        self.pending = np.zeros(len(envs), bool)
+        R = len(envs)
+        self.seed_of_row = np.repeat(np.arange(R // self.k), self.k)
+        self.pending = np.zeros(R, bool)
+        self.pending_action = np.zeros(R, np.int32)
+        self.pending_reward = np.zeros(R, np.float32)
         self.prev_phi = self.prev_g = None
 
     def streams(self, rows: np.ndarray) -> np.ndarray:
@@ -320,22 +325,26 @@ class Actor:
             # (Conditions on seeds are agreed across processes: every process must launch
             # the same jitted programs in the same order. With one process `any` is free.)
             if learner.uses_memory and mesh.any(self.pending.any()):
-                self._store_guidance(params, self.prev_phi, aux["guide_x"], self.prev_g,
-                                     self.pending, stats)
+                r_i = self._guidance(params, self.prev_phi, aux["guide_x"], self.prev_g)
+                self._write(self.pending_action, self.pending_reward, r_i, self.pending,
+                            envs.obs, stats)
             actions = mesh.local(actions).reshape(-1)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs.step(actions)
-        self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
         np.add.at(stats.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
         if learner.uses_memory:
             self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
             self.pending = ~ended
+            self.pending_action[:], self.pending_reward[:] = actions, reward
+            r_i = np.zeros_like(reward)
             if mesh.any(ended.any()):  # the final state is never acted on: encode it
                 x_final = learner.guide_state(params, memory,
                                               mesh.shard(self.streams(next_obs)))
-                self._store_guidance(params, aux["guide_x"], x_final, aux["guide_g"], ended,
-                                     stats)
+                r_i = self._guidance(params, aux["guide_x"], x_final, aux["guide_g"])
+            self._write(actions, reward, r_i, ended, next_obs, stats, term, trunc)
+        else:
+            self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
         for i in np.flatnonzero(ended):
             stats.train_returns[self.seed_of_row[i]].append(float(finished[i]))
         with self.timed("env_time"):
@@ -343,9 +352,19 @@ class Actor:
         if ended.any():
             self.replay.start(envs.obs, ended)
 
-    def _store_guidance(self, params, phi_tm1, phi_t, g_tm1, which: np.ndarray, stats) -> None:
-        r_i = self.mesh.local(self.learner.guidance(params, phi_tm1, phi_t, g_tm1)).reshape(-1)
-        self.replay.set_guidance(r_i, which)
+    def _guidance(self, params, phi_tm1, phi_t, g_tm1) -> np.ndarray:
+        """r^i f32[R] of every row's step from the guidance-space states and sub-goal."""
+        return self.mesh.local(self.learner.guidance(params, phi_tm1, phi_t, g_tm1)).reshape(-1)
+
+    def _write(self, action, reward, r_i, which: np.ndarray, next_obs, stats,
+               term=None, trunc=None) -> None:
+        """Writes the complete transitions of the rows in `which` (a held transition did
+        not end its episode: term and trunc default to False)."""
+        if not which.any():
+            return
+        no = np.zeros_like(which)
+        self.replay.add(action, reward, r_i, no if term is None else term,
+                        no if trunc is None else trunc, next_obs, which)
         stats.guidance_sum += self.envs.per_seed(np.where(which, r_i, 0.0))
         stats.guidance_count += int(which.sum())
 
@@ -354,12 +373,30 @@ class Actor:
         """JSON-able; the keys of a checkpoint's host record."""
         local = lambda x: None if x is None else self.mesh.local(x).tolist()  # noqa: E731
         return {"train_envs": self.envs.host_state(), "pending": self.pending.tolist(),
+                "pending_action": self.pending_action.tolist(),
+                "pending_reward": self.pending_reward.tolist(),
                 "prev_phi": local(self.prev_phi), "prev_g": local(self.prev_g)}
 
     def load_state_dict(self, host: dict[str, Any]) -> None:
-        """Puts the environments and the carried state back (`EnvGroup.restore`)."""
+        """Puts the environments and the carried state back (`EnvGroup.restore`).
+
+        Raises:
+          ValueError: a checkpoint of the earlier format in which a memory agent's
+            transitions waited for their guidance reward inside the replay: it cannot
+            resume exactly under this version.
+        """
+        pending = np.asarray(host["pending"], bool)
+        if pending.any() and "pending_action" not in host:
+            raise ValueError(
+                "this checkpoint was written by an sgrl that stored a transition before its "
+                "guidance reward was known (before each transition was written once); it "
+                "cannot resume exactly here: train into a new --run-dir, or resume it with "
+                "the sgrl that wrote it (its commit is in the run's log)")
         self.envs.restore(host["train_envs"])
-        self.pending = np.asarray(host["pending"], bool)
+        self.pending = pending
+        if "pending_action" in host:
+            self.pending_action[:] = host["pending_action"]
+            self.pending_reward[:] = host["pending_reward"]
         if host["prev_phi"] is None:
             self.prev_phi = self.prev_g = None
             return

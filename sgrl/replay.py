@@ -95,31 +95,27 @@ class Replay:
         self._write_frame(s, obs[s])
         self.started[s] = True
 
-    def add(self, action, reward, guidance, terminated, truncated, next_obs) -> None:
-        """Appends one transition per row, leaving each row's current frame.
+    def add(self, action, reward, guidance, terminated, truncated, next_obs,
+            which: np.ndarray | None = None) -> None:
+        """Appends one complete transition to each row in `which` (default: every row),
+        leaving that row's current frame.
 
         Args:
           action: i32[R]; reward, guidance: f32[R]; terminated, truncated: bool[R];
-          next_obs: u8[R, *obs_shape], the state the transition arrives in.
+          next_obs: u8[R, *obs_shape], the state the transition arrives in. Only the
+            rows in `which` (bool[R] or None) are read.
         """
-        if not self.started.all():
+        which = np.ones(self.num_rows, bool) if which is None else np.asarray(which, bool)
+        s = self._rows[which]
+        if not self.started[s].all():
             raise RuntimeError("Replay.add before Replay.start: store each episode's first frame")
-        s, h = self._rows, self.head
+        h = self.head[s]
         for name, value in zip(_TRANSITION_FIELDS,
                                (action, reward, guidance, terminated, truncated), strict=True):
-            getattr(self, name)[s, h] = value
+            getattr(self, name)[s, h] = np.asarray(value)[s]
         self.valid[s, h] = True
-        self.head = (h + 1) % self.capacity
-        self._write_frame(s, next_obs)
-
-    def set_guidance(self, guidance: np.ndarray, which: np.ndarray, back: int = 1) -> None:
-        """Overwrites the guidance reward of the transition `back` slots behind the head.
-
-        The actor knows r^i of a transition only once it has encoded the state the
-        transition arrived in, which happens after `add`.
-        """
-        s = self._rows[np.asarray(which, bool)]
-        self.guidance[s, (self.head[s] - back) % self.capacity] = guidance[s]
+        self.head[s] = (h + 1) % self.capacity
+        self._write_frame(s, np.asarray(next_obs)[s])
 
     def _write_frame(self, s: np.ndarray, obs: np.ndarray) -> None:
         h = self.head[s]

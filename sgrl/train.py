@@ -522,7 +522,10 @@ class Run:
         self.best.load_state_dict(arrays["best_params"], host)
         self.replay.load_state_dict(self.mesh.local(replay), host["replay_rng"])
         self.t, self.updates = host["t"], host["updates"]
-        self.actor.load_state_dict(host)
+        try:
+            self.actor.load_state_dict(host)
+        except ValueError as e:  # a checkpoint this version cannot resume exactly
+            raise RunError(f"{self.run_dir}: {e}") from None
         self.eval_envs.restarts[:] = host["eval_restarts"]
         self.stats.load_state_dict(host)
         if self.expert is not None:

@@ -216,14 +216,18 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
     assert det(run) == det(full)
     lines = read_metrics(full / "metrics.jsonl")
     # Steps count both environments: 24 per epoch and seed, as with one. Updates come
-    # two per lockstep step (update_every 1) once a seed's two streams hold a batch (8).
+    # two per lockstep step (update_every 1) once a seed's two streams hold a batch (8);
+    # after step t (2 per lockstep) they hold t − 2: each stream's newest transition
+    # waits for the next act's guidance reward (sgrl.actors.Actor).
     assert [m["env_steps"] for m in lines] == [24, 24, 48, 48]
-    assert lines[-1]["updates"] == sum(2 for t in range(2, 49, 2) if t >= 8)
+    assert lines[-1]["updates"] == sum(2 for t in range(2, 49, 2) if t - 2 >= 8)
     assert np.isfinite(lines[-1]["td_loss"]) and lines[-1]["guidance_mean"] != 0
     # Self-teaching reads both streams of each seed from the checkpoint.
     trained = load_trained(full)
     states = selfteach.last_states(selfteach.load_replay(full, trained), 100, streams=2)
-    assert states.shape[:2] == (2, 48)  # every state each seed's two streams acted on
+    # Every stored transition's state: 48 steps per seed, less each stream's newest,
+    # held at the checkpoint for its guidance reward.
+    assert states.shape[:2] == (2, 46)
 
 
 def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
