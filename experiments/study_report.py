@@ -54,6 +54,8 @@ HYPOTHESES = (
      "beyond-pixels-rscale", +1),
     ("B4 that shaping helps by the expert's states, not by its mean bonus",
      "beyond-pixel-guidance", "control-bonus", +1),
+    ("B5 the expert's states, labelled with actions by an inverse-dynamics model of the "
+     "agent's own steps, make dqn faster", "beyond-idm", "dqn", +1),
 )
 
 
