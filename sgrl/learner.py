@@ -281,7 +281,8 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
     else:
         params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
     if cfg.imitation == "idm":  # (dqn has no extractor: k_ext is free; dqn's init unchanged)
-        params["idm"] = InverseDynamics(cfg.num_actions, cfg.hidden).init(k_ext, phi, phi)
+        frame = jnp.zeros((1, *obs_shape), jnp.uint8)
+        params["idm"] = InverseDynamics(cfg.num_actions, cfg.hidden).init(k_ext, frame, frame)
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -382,7 +383,7 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
     td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
     loss, extra = jnp.mean(td), {}
     if cfg.imitation == "idm":
-        extra = _idm_imitation(params, state, batch, memory, cfg, phi_t)
+        extra = _idm_imitation(params, state, batch, memory, cfg)
         loss = loss + extra["idm_loss"] + cfg.imitation_weight * extra["margin_loss"]
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
                           target_mean=jnp.mean(target), **extra)
@@ -396,26 +397,23 @@ def draw_expert_pairs(key: jax.Array, memory: Memory, n: int) -> jax.Array:
 
 
 def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
-                   cfg: LearnerConfig, phi_t):
+                   cfg: LearnerConfig):
     """``imitation="idm"``: the inverse-dynamics loss on the agent's own transitions, and
     the large-margin loss on expert states labelled by that model.
 
     The expert pairs, half a batch, are drawn inside the update, uniformly over the
     memory's allowed pairs, with ``fold_in(state.key, state.step)``: a function of the
-    seed and the step. Gradients: the inverse-dynamics loss reaches its head and φ
-    through φ(s_t) (φ(s_{t+1}), like the TPG direction, runs undifferentiated); the
-    labels are constants; the margin loss reaches φ and the Q head.
+    seed and the step. Gradients: the inverse-dynamics loss trains its own network
+    only; the labels are constants; the margin loss reaches φ and the Q head.
     """
     enc, head, idm = encoder(cfg), _head(cfg), InverseDynamics(cfg.num_actions, cfg.hidden)
-    phi_tp1 = enc.apply(sg(params["encoder"]), batch.obs_tp1)
-    logits = idm.apply(params["idm"], phi_t, phi_tp1)  # [B, A]
+    logits = idm.apply(params["idm"], batch.obs, batch.obs_tp1)  # [B, A]
     idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
                               max(1, batch.obs.shape[0] // 2))
-    phi_e = enc.apply(params["encoder"], memory.frames[pairs[:, 0]])
-    phi_e1 = enc.apply(sg(params["encoder"]), memory.frames[pairs[:, 1]])
-    label = jnp.argmax(sg(idm.apply(params["idm"], sg(phi_e), phi_e1)), -1).astype(jnp.int32)
-    q_e = head.apply(params["q"], phi_e)
+    s_e, s_e1 = memory.frames[pairs[:, 0]], memory.frames[pairs[:, 1]]
+    label = jnp.argmax(idm.apply(sg(params["idm"]), s_e, s_e1), -1).astype(jnp.int32)
+    q_e = head.apply(params["q"], enc.apply(params["encoder"], s_e))
     margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, cfg.margin)
     return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin),
                 idm_acc=jnp.mean(jnp.argmax(logits, -1) == batch.action))

@@ -385,8 +385,8 @@ IDM = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
 
 
 def test_imitation_gradient_routing_and_metrics(memory):
-    """idm: the inverse-dynamics loss trains φ and its head, the margin loss φ and Q; the
-    labels are constants (the margin loss never reaches the inverse-dynamics head)."""
+    """idm: the inverse-dynamics loss trains its own network, the margin loss φ and Q; the
+    labels are constants (the margin loss never reaches the inverse-dynamics model)."""
     state = init(jax.random.key(21), IDM, SHAPE)
     assert set(state.params) == {"encoder", "q", "idm"}
     loss = learner.make_loss(IDM)
@@ -396,8 +396,8 @@ def test_imitation_gradient_routing_and_metrics(memory):
         return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
     idm, margin, td = jax.jit(lambda p: [grad_of(p, t) for t in
                                          ("idm_loss", "margin_loss", "td_loss")])(state.params)
-    assert _leaves_zero(idm["q"]) and not _leaves_zero(idm["idm"])
-    assert not _leaves_zero(idm["encoder"])
+    assert _leaves_zero(idm["q"]) and _leaves_zero(idm["encoder"])
+    assert not _leaves_zero(idm["idm"])
     assert _leaves_zero(margin["idm"]), "the labels must carry no gradient"
     assert not _leaves_zero(margin["q"]) and not _leaves_zero(margin["encoder"])
     assert _leaves_zero(td["idm"])
