@@ -6,7 +6,8 @@ Trains three inverse models offline on the replay of a finished run's newest che
 * ``phi (s' fixed)``: ``networks.InverseDynamics``' first form, on the encoder's φ(s),
   φ(s'), the gradient through φ(s) alone;
 * ``phi (both)``: the same, trained through both;
-* ``stacked``: ``networks.InverseDynamics``, its own convolutions on the two frames.
+* ``stacked``: ``networks.InverseDynamics``, its own encoder on the two frames (XLA's
+  reference convolutions here).
 
     python -m experiments.idm_probe runs/study/basic/dqn/seed10 --steps 300
 """

@@ -282,7 +282,7 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
         params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
     if cfg.imitation == "idm":  # (dqn has no extractor: k_ext is free; dqn's init unchanged)
         frame = jnp.zeros((1, *obs_shape), jnp.uint8)
-        params["idm"] = InverseDynamics(cfg.num_actions, cfg.hidden).init(k_ext, frame, frame)
+        params["idm"] = _idm(cfg).init(k_ext, frame, frame)
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -389,6 +389,10 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
                           target_mean=jnp.mean(target), **extra)
 
 
+def _idm(cfg: LearnerConfig) -> InverseDynamics:
+    return InverseDynamics(cfg.num_actions, cfg.hidden, block=cfg.backend.update_block)
+
+
 def draw_expert_pairs(key: jax.Array, memory: Memory, n: int) -> jax.Array:
     """``n`` expert pairs i32[n, 2] (frame indices), uniform over the pairs ``memory.mask``
     allows (a single-seed memory), with replacement."""
@@ -406,7 +410,7 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     seed and the step. Gradients: the inverse-dynamics loss trains its own network
     only; the labels are constants; the margin loss reaches φ and the Q head.
     """
-    enc, head, idm = encoder(cfg), _head(cfg), InverseDynamics(cfg.num_actions, cfg.hidden)
+    enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
     logits = idm.apply(params["idm"], batch.obs, batch.obs_tp1)  # [B, A]
     idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,

@@ -121,21 +121,19 @@ class DQNHead(nn.Module):
 class InverseDynamics(nn.Module):
     """Beyond the paper: p(a | s, s') from two frames, u8[B, h, w, 1] × 2 → logits f32[B, A]
     (``imitation="idm"``: it labels the expert's state pairs with actions). Its own
-    small network on the frames stacked as channels (three strided convolutions, a
-    hidden layer of ``hidden``), apart from φ: on basic's replay it told the agent's
-    actions apart as well as an inverse model on φ trained end to end (67% and 69% of
-    1,000 held-out transitions after 300 steps) at a twentieth of the cost."""
+    encoder (the paper's layers, narrower) on the two frames stacked as channels, apart
+    from φ, computed by the same ``block`` as φ (the learner's backend)."""
 
     num_actions: int
     hidden: int = 64
+    block: Block = conv_pool_block
+    channels: Sequence[int] = (16, 32, 32)
 
     @nn.compact
     def __call__(self, obs: jax.Array, obs_next: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, obs_next], axis=-1).astype(jnp.float32) / 255.0
-        for ch, k in ((16, 5), (32, 3), (32, 3)):
-            x = nn.relu(nn.Conv(ch, (k, k), (2, 2))(x))
-        x = nn.relu(nn.Dense(self.hidden)(x.reshape(x.shape[0], -1)))
-        return nn.Dense(self.num_actions)(x)
+        x = jnp.concatenate([obs, obs_next], axis=-1)
+        phi = Encoder(self.hidden, self.block, self.channels, name="encoder")(x)
+        return nn.Dense(self.num_actions)(phi)
 
 
 class PolicyHead(nn.Module):
