@@ -56,7 +56,7 @@ def main() -> None:
         rows[f"onednn, first block {'fused' if fuse else 'unfused'}"] = (
             fwd, vjp, _update_time(native))
     jax.clear_caches()
-    rows["xla (reference convolutions)"] = (float("nan"), float("nan"),
+    rows["xla (reference convolutions)"] = (float("nan"), float("nan"),  # (no block row)
                                             _update_time(kernels.backend("xla")))
     print("| encoder | first block fwd (ms) | with VJP (ms) | dqn update (ms) |")
     print("|---|---:|---:|---:|")
