@@ -31,7 +31,8 @@ from sgrl.logs import read_metrics
 
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
-               "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm")
+               "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm", "idm_acc",
+               "margin_loss")
 # (hypothesis, the arm whose change tests it, against which arm, the direction that
 # supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
 HYPOTHESES = (
