@@ -41,8 +41,11 @@ def test_top_k_exact_against_argsort(n, k, ties, drop):
 
 
 def _numpy_extract(params, phi, cache, pairs, mask, k, eps=subgoals.EPS):
-    keys = cache[pairs[:, 0]] @ params["w_k"]
-    vals, idx = _brute_force_topk(keys @ (phi @ params["w_k"]), mask, k)
+    # Scores per frame, then per pair: pairs that share a frame tie exactly. (A matmul
+    # over the pairs' rows can round identical rows differently by their position in
+    # the BLAS kernel's blocks, as OpenBLAS does with AVX2, which breaks such ties.)
+    scores = ((cache @ params["w_k"]) @ (phi @ params["w_k"]))[pairs[:, 0]]
+    vals, idx = _brute_force_topk(scores, mask, k)
     valid = np.isfinite(vals)
     w = np.exp(vals - vals[valid].max()) * valid if valid.any() else np.zeros(k)
     w = w / w.sum() if valid.any() else w
