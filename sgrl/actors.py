@@ -324,11 +324,13 @@ class Actor:
                                        keys, counter, epsilon)
             # (Conditions on seeds are agreed across processes: every process must launch
             # the same jitted programs in the same order. With one process `any` is free.)
-            if learner.uses_memory and mesh.any(self.pending.any()):
+            held = learner.uses_memory and mesh.any(self.pending.any())
+            if held:
                 r_i = self._guidance(params, self.prev_phi, aux["guide_x"], self.prev_g)
-                self._write(self.pending_action, self.pending_reward, r_i, self.pending,
-                            envs.obs, stats)
             actions = mesh.local(actions).reshape(-1)
+        if held:  # (host work: outside act_time)
+            self._write(self.pending_action, self.pending_reward, r_i, self.pending,
+                        envs.obs, stats)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs.step(actions)
         np.add.at(stats.action_counts, (self.seed_of_row, actions), 1)
