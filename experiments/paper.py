@@ -129,25 +129,29 @@ def train_one(cfg: Config) -> None:
           flush=True)
 
 
-def evaluate_one(args: Args, cfg: Config) -> None:
-    """Writes the run's eval_best.json, and for ours its dropout.json and selfteach.json."""
+def evaluate_one(cfg: Config, episodes: int = 100, selfteach_states: int = 10_000,
+                 selfteach_steps: int = 1000) -> list[str]:
+    """Writes the run's eval_best.json (Table 1), and for `ours` its dropout.json and
+    selfteach.json (Table 2); returns the names of the files it wrote or found current."""
     from sgrl import evaluation, selfteach
     from sgrl.runs import load_trained
 
     start = time.perf_counter()
     trained = load_trained(cfg.run_dir)
-    best = evaluation.best_scores(cfg.run_dir, args.eval_episodes, trained=trained)
+    best = evaluation.best_scores(cfg.run_dir, episodes, trained=trained)
     msg = f"best model {best['mean']:.2f} ± {best['stderr']:.2f}"
+    written = [evaluation.BEST_FILE]
     if cfg.agent == "ours":
-        drop = evaluation.memory_dropout(cfg.run_dir, args.eval_episodes, trained=trained)
+        drop = evaluation.memory_dropout(cfg.run_dir, episodes, trained=trained)
         msg += ", memory " + ", ".join(f"{float(k):.0%} {v['mean']:.2f}"
                                        for k, v in drop["keeps"].items())
-        scfg = selfteach.SelfTeachConfig(states=args.selfteach_states,
-                                         steps=args.selfteach_steps)
-        st = selfteach.self_teach(cfg.run_dir, scfg, args.eval_episodes, trained=trained)
+        scfg = selfteach.SelfTeachConfig(states=selfteach_states, steps=selfteach_steps)
+        st = selfteach.self_teach(cfg.run_dir, scfg, episodes, trained=trained)
         msg += f", self-taught {st['mean']:.2f} (agreement {min(st['agreement']):.3f}+)"
-    print(f"[{cfg.task}] {cfg.agent}: {msg} over {args.eval_episodes} episodes per seed "
+        written += [evaluation.DROPOUT_FILE, selfteach.RESULT_FILE]
+    print(f"[{cfg.task}] {cfg.agent}: {msg} over {episodes} episodes per seed "
           f"[{time.perf_counter() - start:.0f} s]", flush=True)
+    return written
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                 train_one(cfg)
             if args.evaluate:
                 for cfg in configs:
-                    evaluate_one(args, cfg)
+                    evaluate_one(cfg, args.eval_episodes, args.selfteach_states,
+                                 args.selfteach_steps)
 
     status = cli.exit_status(body)
     if status == 0:

@@ -44,6 +44,12 @@ PAPER_TABLE1 = {
     "ours": dict(basic=83.0, corridor=2093, defend_center=15.38, health=1644,
                  predict_position=0.52),
 }
+# The paper's Table 2: `ours`' best model with this fraction of its memory kept at test time.
+PAPER_TABLE2 = {
+    "1.0": dict(basic=83.0, defend_center=15.38),
+    "0.5": dict(basic=-202.6, defend_center=12.05),
+    "0.1": dict(basic=-340.5, defend_center=0.85),
+}
 # Normalization anchors (docs/experts.md, "Scores": paper profile, 100 episodes, greedy):
 # 0 = the random policy, 1 = the scripted expert that made the memory.
 ANCHORS = {
@@ -261,14 +267,16 @@ def table2_markdown(t2: dict[str, Any]) -> str:
     agree = [["μ's agreement with Q's greedy labels (min over seeds)"]
              + [f"{min(d[t]['agreement']):.3f}" if t in d else "—" for t in tasks]
              for n, d in t2["rows"].items() if n.startswith("self-taught")]
+    paper = [[f"paper: ours, {float(k):.0%} of memory"] + [str(v.get(t, "—")) for t in tasks]
+             for k, v in PAPER_TABLE2.items()]
     sources = sorted({e["source"] for d in t2["rows"].values() for e in d.values()})
     return (
         "# Table 2: memory dropout at test time, and self-teaching\n\n"
         "`ours`' best models with a fraction of each seed's expert pairs kept at test time "
         "(a mask, drawn per seed; the 10% set is inside the 50% set), and the self-taught "
         "policy μ(a|s), which plays without any memory. Mean ± standard error over seeds. "
-        "The paper's Table 2 numbers are not in DESIGN.md, so none are shown beside.\n\n"
-        + markdown_table(["row"] + tasks, body + agree)
+        "The paper's rows are its Table 2 (basic and defend_center only).\n\n"
+        + markdown_table(["row"] + tasks, body + agree + paper)
         + "\nSources:\n\n" + "".join(f"- `{s}`\n" for s in sources))
 
 

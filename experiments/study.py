@@ -2,15 +2,20 @@
 
     python -m experiments.study run --stage screen [--tasks basic] [--arms ours,dqn]
     python -m experiments.study run --stage confirm --arms dqn,ours,ours-l2
-    python -m experiments.study report          # results/study.md, .json, study_<task>.png
+    python -m experiments.study evaluate --stage confirm   # Table 1/2 files of finished units
+    python -m experiments.study report          # results/study.md, .json, plots
 
 A **unit** is one (task, arm, seed): one seed trained alone, so a unit finishes well
 inside a working session and its small files can be committed as soon as it ends.
 It trains in `runs/study/<task>/<arm>/seed<k>` (checkpoints: a killed unit resumes
 there) and, once finished, its `config.json`, `metrics.jsonl` and `unit.json` (the
 commit it ran on, the expert file's SHA-256, its wall time) are copied to
-`results/study/<task>/<arm>/seed<k>/`. `run` skips every unit whose `unit.json` exists,
-so the same command continues a grid on any machine that has the committed files.
+`results/study/<task>/<arm>/seed<k>/`, with the test-time evaluations of its best model
+that the paper's tables need (`experiments.paper.evaluate_one`: `eval_best.json`, and for
+`ours` `dropout.json` and `selfteach.json`; `--eval-episodes 0` skips them). `evaluate`
+writes them for finished units that lack them, from their checkpoints in `runs/study`.
+`run` skips every unit whose `unit.json` exists, so the same command continues a grid
+on any machine that has the committed files.
 `report` reads only those files: it rebuilds the study's tables without training.
 
 The grid (arms, stages, tasks, schedule) is `experiments/study_grid.py`.
@@ -31,9 +36,10 @@ from pathlib import Path
 import tyro
 
 from experiments import cli, study_report
-from experiments.paper import collect_if_missing, parse_list
+from experiments.paper import collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
 from sgrl.config import Config, ConfigError, preset, resolve
+from sgrl.tasks import TASK_NAMES
 
 ROOT, RESULTS = Path("runs/study"), Path("results/study")
 UNIT_FILES = ("config.json", "metrics.jsonl")
@@ -44,11 +50,12 @@ class Args:
     """Run (or resume) the study's units, or rebuild its report from the committed files."""
 
     command: tyro.conf.Positional[str] = "run"
-    """`run` (train the missing units of a stage, then report) or `report`."""
+    """`run` (train the missing units of a stage, then report), `evaluate` (write the
+    missing evaluations of a stage's finished units, then report) or `report`."""
     stage: str = "screen"
     """`screen` (seeds 0-2) or `confirm` (seeds 10-19)."""
     tasks: str = ",".join(TASKS)
-    """Comma-separated tasks."""
+    """Comma-separated tasks (the study's two by default; any of the five, or `all`)."""
     arms: str = "all"
     """Comma-separated arm names (`ARMS`), or `all`."""
     seeds: str = ""
@@ -66,6 +73,9 @@ class Args:
     missing). Every arm of a task reads the same file."""
     out: str = "results"
     """Where study.md, study.json and the plots go."""
+    eval_episodes: int = 100
+    """Test episodes of each finished unit's best model (Table 1) and, for `ours`, of its
+    memory dropout and self-taught policy (Table 2); 0 skips these evaluations."""
 
 
 def unit_config(task: str, arm: str, seed: int, root: Path = ROOT, base: str = "cpu",
@@ -104,16 +114,23 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def run_unit(cfg: Config, arm: str, results: Path) -> None:
-    """Trains (or resumes) one unit and copies its small files to `results`."""
+def _copy(cfg: Config, arm: str, results: Path, names) -> Path:
+    dest = unit_dir(results, cfg.task, arm, cfg.seed)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        shutil.copy2(Path(cfg.run_dir) / name, dest / name)
+    return dest
+
+
+def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100) -> None:
+    """Trains (or resumes) one unit, evaluates its best model, and copies its small files
+    to `results`."""
     from sgrl.train import train
 
     start = time.perf_counter()
     train(cfg)
-    dest = unit_dir(results, cfg.task, arm, cfg.seed)
-    dest.mkdir(parents=True, exist_ok=True)
-    for name in UNIT_FILES:
-        shutil.copy2(Path(cfg.run_dir) / name, dest / name)
+    evaluated = evaluate_one(cfg, eval_episodes) if eval_episodes else []
+    dest = _copy(cfg, arm, results, (*UNIT_FILES, *evaluated))
     expert = Path(cfg.expert)
     info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": _commit(),
             "expert": str(expert), "expert_sha256": _sha256(expert) if expert.exists() else None,
@@ -121,11 +138,25 @@ def run_unit(cfg: Config, arm: str, results: Path) -> None:
     (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")  # last: marks it done
 
 
+def evaluate_unit(cfg: Config, arm: str, results: Path, eval_episodes: int) -> bool:
+    """Writes a finished unit's missing evaluations from its checkpoints; False when the
+    unit's run directory is not on this machine (its files in `results` are all there is)."""
+    if not (Path(cfg.run_dir) / "checkpoints").is_dir():
+        return False
+    dest = _copy(cfg, arm, results, evaluate_one(cfg, eval_episodes))
+    info = json.loads((dest / "unit.json").read_text())
+    info["eval_commit"] = _commit()  # the training commit stays `commit`
+    (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")
+    return True
+
+
 def run(args: Args) -> int:
-    tasks = parse_list(args.tasks, TASKS, "task")
+    tasks = parse_list(args.tasks, TASK_NAMES, "task")
     arms = parse_list(args.arms, tuple(ARMS), "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
+    if args.eval_episodes < 0:
+        raise ConfigError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
     try:
         seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
                  else list(STAGES[args.stage]))
@@ -136,15 +167,26 @@ def run(args: Args) -> int:
     configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
                               expert_dir=Path(args.expert_dir)) for u in units}
     results = Path(args.results)
-    todo = [u for u in units if not (unit_dir(results, *u) / "unit.json").exists()]
-    print(f"[study] {args.stage}: {len(units) - len(todo)} of {len(units)} units done, "
+    done = [u for u in units if (unit_dir(results, *u) / "unit.json").exists()]
+    if args.command == "evaluate":
+        todo = [u for u in done if args.eval_episodes and not (
+            unit_dir(results, *u) / "eval_best.json").exists()]
+        print(f"[study] {args.stage}: {len(todo)} of {len(done)} finished units lack their "
+              "evaluations", flush=True)
+        for task, arm, seed in todo[:args.max_units or None]:
+            if not evaluate_unit(configs[(task, arm, seed)], arm, results, args.eval_episodes):
+                print(f"[study] {task} {arm} seed {seed}: no checkpoints in "
+                      f"{configs[(task, arm, seed)].run_dir}; skipped", flush=True)
+        return 0
+    todo = [u for u in units if u not in done]
+    print(f"[study] {args.stage}: {len(done)} of {len(units)} units done, "
           f"{len(todo)} to run", flush=True)
     for n, (task, arm, seed) in enumerate(todo[:args.max_units or None]):
         cfg = configs[(task, arm, seed)]
         if cfg.agent != "dqn":
             collect_if_missing(Path(cfg.expert), task)
         print(f"[study] unit {n + 1}/{len(todo)}: {task} {arm} seed {seed}", flush=True)
-        run_unit(cfg, arm, results)
+        run_unit(cfg, arm, results, args.eval_episodes)
     return 0
 
 
@@ -152,9 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make study")
 
     def body():
-        if args.command not in ("run", "report"):
-            raise ConfigError(f"unknown command {args.command!r}; choose run or report")
-        if args.command == "run":
+        if args.command not in ("run", "evaluate", "report"):
+            raise ConfigError(f"unknown command {args.command!r}; choose run, evaluate or "
+                              "report")
+        if args.command != "report":
             run(args)
         study_report.write(Path(args.results), Path(args.out))
 

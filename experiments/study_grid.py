@@ -28,7 +28,9 @@ from typing import Any
 ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "dqn": ("dqn", {}, "the baseline"),
     "ours": ("ours", {}, "the method as DESIGN.md reads the paper"),
+    "lfd": ("lfd", {}, "the paper's other baseline: DQN with the expert's states (Table 1)"),
     "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
+    "ours-half-data": ("ours-half-data", {}, "half of the expert's pairs (Table 1)"),
     "ours-frozen": ("ours", {"tpg_weight": 0.0}, "the extractor never trains (TPG off)"),
     "ours-const-g": ("ours", {"subgoal": "constant", "beta": 0.0},
                      "g = 1/√V, β = 0: the factorized head alone (should match dqn)"),
@@ -61,5 +63,10 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")
+"""The study's tasks: its hypotheses are tested on both. The paper's tables take the
+confirmation stage's units of any of the five tasks (`sgrl.tasks.TASK_NAMES`)."""
+TABLE_ARMS = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data", "beyond-idm")
+"""The rows of the paper's Table 1 in the report, in this order (the paper's agents, then
+the successor beyond it)."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

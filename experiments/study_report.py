@@ -2,8 +2,10 @@
 
     python -m experiments.study report      # or: make study-report
 
-Reads `results/study/<task>/<arm>/seed<k>/{config.json, metrics.jsonl, unit.json}` and
-writes `results/study.md`, `results/study.json` and `results/study_<task>.png`.
+Reads `results/study/<task>/<arm>/seed<k>/{config.json, metrics.jsonl, unit.json}` (and
+the best-model evaluations where a unit has them: `eval_best.json`, `dropout.json`,
+`selfteach.json`) and writes `results/study.md`, `results/study.json` and
+`results/study_<stage>_<task>.png`.
 
 Per unit (one seed): **AUC**, the mean evaluation return over all its epochs (the area
 under the learning curve: "faster" without a threshold), and **final**, the mean of its
@@ -14,6 +16,11 @@ t-interval and p, the permutation p and the bootstrap interval (``experiments.st
 the IQM where n ≥ 5. A verdict reads "supported" only where both Welch's test and the
 permutation test give p < 0.05 on every task, "contradicted" where they do so against
 it, and "open" otherwise.
+
+The paper's tables come from the confirmation stage, on whichever of the five tasks have
+units there: Table 1 (each seed's best model over its test episodes; the self-taught
+policy of `ours`), Table 2 (`ours` with 100/50/10% of its memory at test time) and the
+learning speed (AUC) of every arm against `dqn`, each with the paper's numbers beside.
 """
 
 from __future__ import annotations
@@ -25,9 +32,10 @@ from typing import Any
 import numpy as np
 
 from experiments import stats
-from experiments.report import ANCHORS, iqm
-from experiments.study_grid import ARMS, STAGES, TASKS
+from experiments.report import ANCHORS, PAPER_TABLE1, PAPER_TABLE2, digits_of, iqm, mean_se
+from experiments.study_grid import ARMS, STAGES, TABLE_ARMS, TASKS
 from sgrl.logs import read_metrics
+from sgrl.tasks import TASK_NAMES
 
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
@@ -64,8 +72,24 @@ def stage_of(seed: int) -> str:
     return next((name for name, seeds in STAGES.items() if seed in seeds), "other")
 
 
+def _evaluations(unit: Path) -> dict[str, Any]:
+    """A unit's test-time scores (one seed each): best model, memory kept, self-taught."""
+    out: dict[str, Any] = {}
+    if (unit / "eval_best.json").exists():
+        out["best"] = json.loads((unit / "eval_best.json").read_text())["per_seed_mean"][0]
+    if (unit / "dropout.json").exists():
+        keeps = json.loads((unit / "dropout.json").read_text())["keeps"]
+        out["dropout"] = {k: v["per_seed_mean"][0] for k, v in keeps.items()}
+    if (unit / "selfteach.json").exists():
+        st = json.loads((unit / "selfteach.json").read_text())
+        out["selfteach"] = st["per_seed_mean"][0]
+        out["selfteach_agreement"] = st["agreement"][0]
+    return out
+
+
 def load_units(results: Path) -> list[dict[str, Any]]:
-    """Every finished unit: its task, arm, seed, stage, curve and last-epoch diagnostics."""
+    """Every finished unit: its task, arm, seed, stage, curve, last-epoch diagnostics and
+    test-time evaluations (where it has them)."""
     units = []
     for info_path in sorted(results.glob("*/*/seed*/unit.json")):
         info = json.loads(info_path.read_text())
@@ -82,7 +106,8 @@ def load_units(results: Path) -> list[dict[str, Any]]:
                           curve=curve.tolist(), auc=float(curve.mean()),
                           final=float(curve[-5:].mean()), diagnostics=diag,
                           actions=lines[-1].get("train_action_frac"),
-                          epoch_time=float(np.sum([m["epoch_time"] for m in lines]))))
+                          epoch_time=float(np.sum([m["epoch_time"] for m in lines])),
+                          **_evaluations(info_path.parent)))
     return units
 
 
@@ -98,6 +123,49 @@ def cells(units) -> dict[tuple[str, str, str], list[dict]]:
 def compare(cell_a, cell_b) -> dict[str, Any]:
     return {m: stats.difference([u[m] for u in cell_a], [u[m] for u in cell_b])
             for m in ("auc", "final")}
+
+
+TABLE_STAGE = "confirm"
+"""The stage whose units fill the paper's tables (never the screening seeds)."""
+
+
+def _entry(us: list[dict], value) -> dict[str, Any] | None:
+    """Mean ± s.e. over the units that have `value(u)`, with their n and seeds."""
+    have = [(u["seed"], value(u)) for u in us if value(u) is not None]
+    if not have:
+        return None
+    mean, se = mean_se([v for _, v in have])
+    return {"mean": mean, "stderr": se, "n": len(have), "seeds": [s for s, _ in have],
+            "per_seed": [v for _, v in have]}
+
+
+def paper_tables(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
+    """Table 1 (best model; `ours`' self-taught policy), Table 2 (`ours` with part of its
+    memory) and the learning speed against `dqn`, from `TABLE_STAGE`'s units."""
+    stage = TABLE_STAGE
+    tasks = [t for t in TASK_NAMES if any(k[:2] == (stage, t) for k in by)]
+
+    def rows(named_values):
+        out = {}
+        for name, arm, value in named_values:
+            cells_ = {t: _entry(by.get((stage, t, arm), []), value) for t in tasks}
+            if any(cells_.values()):
+                out[name] = {t: c for t, c in cells_.items() if c}
+        return out
+
+    table1 = rows([(a, a, lambda u: u.get("best")) for a in TABLE_ARMS]
+                  + [("ours, self-taught μ (no memory)", "ours", lambda u: u.get("selfteach"))])
+    table2 = rows([(f"ours, {float(k):.0%} of memory", "ours",
+                    lambda u, k=k: u.get("dropout", {}).get(k)) for k in ("1.0", "0.5", "0.1")]
+                  + [("ours, self-taught μ (no memory)", "ours", lambda u: u.get("selfteach"))])
+    speed = {}
+    for arm in ARMS:
+        for t in tasks:
+            if arm != "dqn" and (stage, t, arm) in by and (stage, t, "dqn") in by:
+                speed.setdefault(arm, {})[t] = compare(by[(stage, t, arm)],
+                                                       by[(stage, t, "dqn")])["auc"]
+    return {"stage": stage, "tasks": tasks, "table1": table1, "table2": table2,
+            "speed_vs_dqn": speed}
 
 
 def build(results: Path) -> dict[str, Any]:
@@ -128,7 +196,7 @@ def build(results: Path) -> dict[str, Any]:
                        else "contradicted" if all(sig) and not any(up) else "open")
             verdicts.append(dict(stage=stage, hypothesis=text, arm=arm, against=base,
                                  verdict=verdict, auc=per_task))
-    return {"units": units, "table": table, "verdicts": verdicts}
+    return {"units": units, "table": table, "verdicts": verdicts, "tables": paper_tables(by)}
 
 
 def _num(x: float, fmt: str) -> str:
@@ -162,7 +230,7 @@ def markdown(report: dict[str, Any]) -> str:
         if not rows:
             continue
         out += [f"## Stage `{stage}` (seeds {STAGES[stage].start}–{STAGES[stage].stop - 1})", ""]
-        for task in TASKS:
+        for task in TASK_NAMES:
             trows = [r for r in rows if r["task"] == task]
             if not trows:
                 continue
@@ -176,7 +244,7 @@ def markdown(report: dict[str, Any]) -> str:
                 out.append(f"| `{r['arm']}` | {len(r['seeds'])} | "
                            f"{', '.join(f'{x:.1f}' for x in r['auc'])} | "
                            f"{np.mean(r['auc']):.1f} | {np.mean(r['final']):.1f} | {diff} |")
-            out += ["", f"![{task}](study_{task}.png)", "",
+            out += ["", f"![{task}, {stage}](study_{stage}_{task}.png)", "",
                     "Diagnostics (mean over seeds of each seed's second-half mean):", "",
                     "| arm | " + " | ".join(DIAGNOSTICS) + " |",
                     "|---|" + "---:|" * len(DIAGNOSTICS)]
@@ -201,7 +269,48 @@ def markdown(report: dict[str, Any]) -> str:
             out += ["", "H5 (runs too short and too few) is not an arm: the confirmation "
                     "stage's 10 seeds answer its second half; its first needs a longer "
                     "schedule.", ""]
-    return "\n".join(out) + "\n"
+    return "\n".join(out + tables_markdown(report["tables"])) + "\n"
+
+
+def _cell(e: dict | None, task: str) -> str:
+    if e is None:
+        return "—"
+    d = digits_of(task)
+    return f"{e['mean']:.{d}f} ± {e['stderr']:.{d}f} (n={e['n']})"
+
+
+def tables_markdown(t: dict[str, Any]) -> list[str]:
+    tasks = t["tasks"]
+    if not tasks:
+        return []
+    head = ["| row | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+
+    def body(rows: dict[str, dict]) -> list[str]:
+        return [f"| {name} | " + " | ".join(_cell(r.get(task), task) for task in tasks) + " |"
+                for name, r in rows.items()]
+
+    def paper(name: str, numbers: dict[str, float]) -> str:
+        return f"| paper: {name} | " + " | ".join(str(numbers.get(x, "—")) for x in tasks) + " |"
+
+    out = [f"## The paper's tables (stage `{t['stage']}`)", "",
+           "Each seed's best model (by its per-epoch evaluation) played over its test "
+           "episodes (`eval_best.json`: 100 at ε = 0.05), mean ± standard error over seeds; "
+           "n = seeds. The paper's numbers (its own schedule: 700 epochs, one update per "
+           "step) are beside for scale, not as a like-for-like comparison.", "",
+           "### Table 1: best-model score", "", *head, *body(t["table1"]),
+           *(paper(a, PAPER_TABLE1[a]) for a in PAPER_TABLE1), "",
+           "### Table 2: `ours` with part of its memory at test time", "", *head,
+           *body(t["table2"]),
+           *(paper(f"ours, {float(k):.0%} of memory", v) for k, v in PAPER_TABLE2.items()), "",
+           "### Learning speed: AUC − `dqn` [Welch 95%], Welch p, permutation p (n arm/dqn)", "",
+           *head]
+    for arm, per in t["speed_vs_dqn"].items():
+        out.append(f"| `{arm}` | " + " | ".join(
+            f"{d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
+            f"{_num(d['welch_ci95'][1], '+.1f')}], {_num(d['welch_p'], '.3f')}, "
+            f"{_num(d['perm_p'], '.3f')} ({d['n_a']}/{d['n_b']})" if (d := per.get(task))
+            else "—" for task in tasks) + " |")
+    return out + [""]
 
 
 def plot(report: dict[str, Any], out: Path) -> list[Path]:
@@ -211,8 +320,8 @@ def plot(report: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    for task in TASKS:
-        units = [u for u in report["units"] if u["task"] == task]
+    for stage, task in ((st, t) for st in STAGES for t in TASK_NAMES):
+        units = [u for u in report["units"] if u["task"] == task and u["stage"] == stage]
         if not units:
             continue
         arms = [a for a in ARMS if any(u["arm"] == a for u in units)]
@@ -241,10 +350,10 @@ def plot(report: dict[str, Any], out: Path) -> list[Path]:
         axes.flat[0].legend(fontsize=6, loc="lower right")
         fig.supxlabel("epoch", fontsize=8)
         fig.supylabel("eval return", fontsize=8)
-        fig.suptitle(f"{task}: every seed (thin), the mean (thick), dqn's mean (dashed)",
-                     fontsize=10)
+        fig.suptitle(f"{task}, stage {stage}: every seed (thin), the mean (thick), dqn's mean "
+                     "(dashed)", fontsize=10)
         fig.tight_layout()
-        path = out / f"study_{task}.png"
+        path = out / f"study_{stage}_{task}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)

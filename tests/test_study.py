@@ -44,7 +44,7 @@ def test_monte_carlo_permutation_and_bootstrap_on_ten_seeds():
     assert same["perm_p"] == pytest.approx(1.0) and not stats.significant(same)
 
 
-def _write_unit(root: Path, task: str, arm: str, seed: int, curve) -> None:
+def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None) -> None:
     d = root / task / arm / f"seed{seed}"
     d.mkdir(parents=True)
     (d / "config.json").write_text("{}")
@@ -55,15 +55,18 @@ def _write_unit(root: Path, task: str, arm: str, seed: int, curve) -> None:
                                 "g_spread": 0.5, "refresh_pairs_changed": None}) + "\n")
     (d / "unit.json").write_text(json.dumps({"task": task, "arm": arm, "seed": seed,
                                              "commit": "abc1234"}))
+    if best is not None:  # the best model's test episodes (Table 1), as evaluate_one writes
+        (d / "eval_best.json").write_text(json.dumps({"per_seed_mean": [best]}))
 
 
 def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     rng = np.random.default_rng(1)
     for task in study.TASKS:
         for seed in range(10, 20):  # the confirmation stage's seeds
-            _write_unit(tmp_path, task, "dqn", seed, rng.normal(0, 1, 8))
+            _write_unit(tmp_path, task, "dqn", seed, rng.normal(0, 1, 8), best=float(seed))
             _write_unit(tmp_path, task, "ours", seed, rng.normal(0, 1, 8))
             _write_unit(tmp_path, task, "ours-l2", seed, rng.normal(5, 1, 8))
+    _write_unit(tmp_path, "health", "dqn", 10, rng.normal(0, 1, 8), best=500.0)
     report = study_report.write(tmp_path, tmp_path / "out")
     rows = {(r["task"], r["arm"]): r for r in report["table"]}
     assert rows[("basic", "ours-l2")]["vs_dqn"]["auc"]["n_a"] == 10
@@ -73,13 +76,24 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     assert verdicts == {"ours-l2": "supported"}
     text = (tmp_path / "out" / "study.md").read_text()
     assert "Stage `confirm`" in text and "| `ours-l2` | 10 |" in text
-    assert (tmp_path / "out" / "study_basic.png").stat().st_size > 0
+    assert (tmp_path / "out" / "study_confirm_basic.png").stat().st_size > 0
+    # The paper's tables: the confirmation stage's units of every task that has them.
+    tables = report["tables"]
+    assert tables["tasks"] == ["basic", "defend_center", "health"]
+    best = tables["table1"]["dqn"]
+    assert best["basic"]["n"] == 10 and best["basic"]["mean"] == pytest.approx(14.5)
+    assert best["health"]["n"] == 1 and best["health"]["stderr"] == 0.0
+    assert "ours" not in tables["table1"]  # no unit of ours has a best-model evaluation
+    assert tables["speed_vs_dqn"]["ours-l2"]["basic"]["n_a"] == 10
+    assert "health" not in tables["speed_vs_dqn"]["ours-l2"]  # no ours-l2 unit there
+    assert "| dqn | 14.50 ± 0.96 (n=10) |" in text and "| paper: dqn | 82.5 |" in text
 
 
 def test_bad_study_arguments_exit_2_with_the_fix():
     for args, needle in ((["run", "--arms", "nosucharm"], "unknown arm"),
                          (["run", "--stage", "nosuch"], "unknown stage"),
                          (["run", "--tasks", "nosuchtask"], "unknown task"),
+                         (["evaluate", "--eval-episodes", "-1"], "--eval-episodes"),
                          (["nosuchcommand"], "unknown command")):
         proc = subprocess.run([sys.executable, "-m", "experiments.study", *args],
                               capture_output=True, text=True)
@@ -101,7 +115,8 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     args = [sys.executable, "-m", "experiments.study", "run", "--preset", "smoke",
             "--tasks", "basic", "--arms", "beyond-pixel-guidance", "--seeds", "0",
             "--root", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
-            "--out", str(tmp_path / "out"), "--expert-dir", str(expert_file.parent)]
+            "--out", str(tmp_path / "out"), "--expert-dir", str(expert_file.parent),
+            "--eval-episodes", "2"]
     first = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
     unit = tmp_path / "results" / "basic" / "beyond-pixel-guidance" / "seed0"
@@ -111,6 +126,8 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     assert (config["similarity"], config["guidance_space"]) == ("pixels", "pixels")
     assert any(m["guidance_mean"] != 0 for m in lines)  # the pixel guidance reached the replay
     assert json.loads((unit / "unit.json").read_text())["expert_sha256"]
+    best = json.loads((unit / "eval_best.json").read_text())  # Table 1's test episodes
+    assert best["episodes"] == 2 and len(best["returns"][0]) == 2
     assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "0 to run" in second.stdout
