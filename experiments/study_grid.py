@@ -60,6 +60,9 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                    "beyond the paper: dqn, and the expert's states labelled with actions by "
                    "an inverse-dynamics model of the agent's own steps, imitated by DQfD's "
                    "large-margin loss (no memory, no sub-goals, no expert actions)"),
+    "beyond-idm3": ("beyond-idm", {"idm_frames": 3},
+                    "as beyond-idm, the inverse model reading (s_t, s_{t+1}, s_{t+2}): an "
+                    "action that shows one step late (defend_center's shots) is seen"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

@@ -65,6 +65,7 @@ HYPOTHESES = (
      "beyond-pixel-guidance", "control-bonus", +1),
     ("B5 the expert's states, labelled with actions by an inverse-dynamics model of the "
      "agent's own steps, make dqn faster", "beyond-idm", "dqn", +1),
+    ("B6 ... with an inverse model that reads three frames", "beyond-idm3", "dqn", +1),
 )
 
 

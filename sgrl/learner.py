@@ -143,6 +143,11 @@ class Method:
     """λ of the large-margin loss on the labelled expert states ("idm")."""
     margin: float = 0.8
     """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
+    idm_frames: int = 2
+    """How many consecutive frames the inverse model reads ("idm"): 2, (s_t, s_{t+1}); or
+    3, (s_t, s_{t+1}, s_{t+2}), where an action shows one step late (defend_center's
+    pistol fires on the frame after the press: docs/method.md). With 3, transitions whose
+    episode ends at t+1 and expert pairs without a successor are left out."""
 
 
 SEED_VMAPS = ("map", "loop", "batched")
@@ -221,6 +226,8 @@ class Batch(NamedTuple):
     terminated: jax.Array  # f32[B, n]
     truncated: jax.Array  # f32[B, n]
     obs_tpn: jax.Array  # u8[B, h, w, 1]  s_{t+m}, m = n or the first end
+    obs_tp2: jax.Array | None = None  # u8[B, h, w, 1]  s_{t+2}, valid where step t+1 is
+    # in the window (terminated[:, 0] = truncated[:, 0] = 0); read by idm_frames = 3 only
 
 
 @flax.struct.dataclass
@@ -282,7 +289,8 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
         params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
     if cfg.imitation == "idm":  # (dqn has no extractor: k_ext is free; dqn's init unchanged)
         frame = jnp.zeros((1, *obs_shape), jnp.uint8)
-        params["idm"] = _idm(cfg).init(k_ext, frame, frame)
+        first = jnp.zeros((1, *obs_shape[:-1], obs_shape[-1] * (cfg.idm_frames - 1)), jnp.uint8)
+        params["idm"] = _idm(cfg).init(k_ext, first, frame)
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -411,16 +419,30 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     only; the labels are constants; the margin loss reaches φ and the Q head.
     """
     enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
-    logits = idm.apply(params["idm"], batch.obs, batch.obs_tp1)  # [B, A]
-    idm_loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
+    if cfg.idm_frames == 2:
+        x, x_last = batch.obs, batch.obs_tp1
+        valid = jnp.ones(batch.action.shape, jnp.float32)
+    else:  # the first two frames as channels, then s_{t+2}
+        x, x_last = jnp.concatenate([batch.obs, batch.obs_tp1], -1), batch.obs_tp2
+        valid = (1.0 - batch.terminated[:, 0]) * (1.0 - batch.truncated[:, 0])
+    logits = idm.apply(params["idm"], x, x_last)  # [B, A]
+    count = jnp.maximum(jnp.sum(valid), 1.0)
+    idm_loss = jnp.sum(valid * jax.vmap(losses.bc_loss)(logits, batch.action)) / count
+    idm_acc = jnp.sum(valid * (jnp.argmax(logits, -1) == batch.action)) / count
+    if cfg.idm_frames == 3:  # only pairs (f, f+1) followed by a pair (f+1, f+2)
+        starts = jnp.zeros(memory.frames.shape[0], bool).at[memory.pairs[:, 0]].set(True)
+        memory = memory.replace(mask=memory.mask & starts[memory.pairs[:, 1]])
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
                               max(1, batch.obs.shape[0] // 2))
     s_e, s_e1 = memory.frames[pairs[:, 0]], memory.frames[pairs[:, 1]]
-    label = jnp.argmax(idm.apply(sg(params["idm"]), s_e, s_e1), -1).astype(jnp.int32)
+    if cfg.idm_frames == 2:
+        e, e_last = s_e, s_e1
+    else:
+        e, e_last = jnp.concatenate([s_e, s_e1], -1), memory.frames[pairs[:, 1] + 1]
+    label = jnp.argmax(idm.apply(sg(params["idm"]), e, e_last), -1).astype(jnp.int32)
     q_e = head.apply(params["q"], enc.apply(params["encoder"], s_e))
     margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, cfg.margin)
-    return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin),
-                idm_acc=jnp.mean(jnp.argmax(logits, -1) == batch.action))
+    return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin), idm_acc=idm_acc)
 
 
 def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):

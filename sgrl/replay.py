@@ -180,6 +180,7 @@ class Replay:
             terminated=(term & live).astype(f32),
             truncated=((trunc | cut) & live).astype(f32),
             obs_tpn=self.frames[s2, (idx + last + 1) % C],
+            obs_tp2=self.frames[s2, (idx + 2) % C],
         )
 
     # ------------------------------------------------------------ checkpointing

@@ -461,3 +461,54 @@ def test_learning_check_idm_labels_the_experts_states_and_q_imitates_them():
     q = head.apply(state.params["q"], enc.apply(state.params["encoder"], s))
     agree = float(np.mean(np.asarray(jnp.argmax(q, -1)) == a_expert))
     assert agree >= 0.9, f"greedy Q matches the expert's actions on {agree:.0%} of its states"
+
+
+def _late_shift_problem(rng, n, expert=False):
+    """As `_shift_problem`, but an action shows one step late: s_t → s_{t+1} moves the
+    column by the previous (random) action, s_{t+1} → s_{t+2} by a_t. The expert's a_t
+    moves the column toward the centre from where it was at s_t."""
+    W = SHAPE[1]
+    x0 = rng.integers(4, W - 4, n)
+    prev = rng.integers(0, A, n)
+    a = np.where(x0 < W // 2, 1, 0) if expert else rng.integers(0, A, n)
+
+    def move(x, act):
+        return x + np.where(act == 0, -2, np.where(act == 1, 2, 0))
+
+    def frames(col):
+        f = np.full((n, *SHAPE), 20, np.uint8)
+        f[np.arange(n), :, col, 0] = 230
+        return f
+    x1 = move(x0, prev)
+    return frames(x0), frames(x1), frames(move(x1, a)), a.astype(np.int32)
+
+
+@pytest.mark.parametrize("frames, readable", [(3, True), (2, False)])
+def test_learning_check_three_frames_read_an_action_that_shows_late(frames, readable):
+    """idm_frames = 3 labels an action whose effect shows one step late, and Q imitates
+    the expert through those labels; a two-frame model sees only the previous action."""
+    cfg = dataclasses.replace(IDM, idm_frames=frames)
+    rng = np.random.default_rng(23)
+    s0, s1, s2, a_expert = _late_shift_problem(rng, 40, expert=True)
+    # 40 expert episodes of 3 frames: pairs (s0, s1), which has a successor, and (s1, s2).
+    mem = subgoals.make_memory(np.stack([s0, s1, s2], 1).reshape(-1, *SHAPE),
+                               np.concatenate([np.stack([3 * np.arange(40) + k,
+                                                         3 * np.arange(40) + k + 1], 1)
+                                               for k in (0, 1)]))
+    state = init(jax.random.key(23), cfg, SHAPE)
+    update = jax.jit(learner.make_update(cfg))
+    zeros = np.zeros((B, N_STEP), np.float32)
+    ends = zeros.copy()
+    ends[:, 1] = 1.0  # the episode ends after step t+1: s_{t+2} exists, targets are 0
+    for _ in range(400):
+        obs, obs1, obs2, a = _late_shift_problem(rng, B)
+        state, metrics = update(state, Batch(obs, a, obs1, zeros, zeros, ends, zeros, obs2,
+                                             obs_tp2=obs2), mem)
+    enc, head = learner.encoder(cfg), learner._head(cfg)
+    q = head.apply(state.params["q"], enc.apply(state.params["encoder"], s0))
+    agree = float(np.mean(np.asarray(jnp.argmax(q, -1)) == a_expert))
+    if readable:
+        assert float(metrics["idm_acc"]) >= 0.75
+        assert agree >= 0.9, f"greedy Q matches the expert on {agree:.0%} of its states"
+    else:
+        assert float(metrics["idm_acc"]) < 0.6, "two frames cannot see a_t"
