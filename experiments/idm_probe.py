@@ -90,17 +90,23 @@ def probe_labels(run_dir: str) -> dict:
     params = jax.tree.map(lambda x: x[0], trained.params)
     frames, pairs = np.asarray(trained.memory.frames), np.asarray(trained.memory.pairs)
     true = datasets.load_actions(trained.cfg.expert)
+    if lcfg.idm_frames == 3:  # the pairs (f, f+1) followed by (f+1, f+2), as in training
+        keep = np.isin(pairs[:, 1], pairs[:, 0])
+        pairs, true = pairs[keep], true[keep]
     idm, enc, head = learner._idm(lcfg), learner.encoder(lcfg), learner._head(lcfg)
 
     @jax.jit
-    def label_and_greedy(x, x1):
-        label = jnp.argmax(idm.apply(params["idm"], x, x1), -1)
-        greedy = jnp.argmax(head.apply(params["q"], enc.apply(params["encoder"], x)), -1)
+    def label_and_greedy(s, s1, s2):
+        x, x_last = (s, s1) if lcfg.idm_frames == 2 else (jnp.concatenate([s, s1], -1), s2)
+        label = jnp.argmax(idm.apply(params["idm"], x, x_last), -1)
+        greedy = jnp.argmax(head.apply(params["q"], enc.apply(params["encoder"], s)), -1)
         return label, greedy
 
     label, greedy = [], []
     for i in range(0, len(pairs), 256):
-        lab, gr = label_and_greedy(frames[pairs[i:i + 256, 0]], frames[pairs[i:i + 256, 1]])
+        p = pairs[i:i + 256]
+        last = np.minimum(p[:, 1] + 1, len(frames) - 1)  # (read with 3 frames only)
+        lab, gr = label_and_greedy(frames[p[:, 0]], frames[p[:, 1]], frames[last])
         label.append(np.asarray(lab))
         greedy.append(np.asarray(gr))
     label, greedy = np.concatenate(label), np.concatenate(greedy)

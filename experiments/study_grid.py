@@ -63,6 +63,9 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "beyond-idm3": ("beyond-idm", {"idm_frames": 3},
                     "as beyond-idm, the inverse model reading (s_t, s_{t+1}, s_{t+2}): an "
                     "action that shows one step late (defend_center's shots) is seen"),
+    "beyond-idm3-balanced": ("beyond-idm", {"idm_frames": 3, "idm_balance": True},
+                             "as beyond-idm3, the inverse model trained class-balanced (the "
+                             "agent's most frequent action is not its prior)"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

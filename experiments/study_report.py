@@ -66,6 +66,7 @@ HYPOTHESES = (
     ("B5 the expert's states, labelled with actions by an inverse-dynamics model of the "
      "agent's own steps, make dqn faster", "beyond-idm", "dqn", +1),
     ("B6 ... with an inverse model that reads three frames", "beyond-idm3", "dqn", +1),
+    ("B7 ... and trains class-balanced", "beyond-idm3-balanced", "dqn", +1),
 )
 
 

@@ -148,6 +148,11 @@ class Method:
     3, (s_t, s_{t+1}, s_{t+2}), where an action shows one step late (defend_center's
     pistol fires on the frame after the press: docs/method.md). With 3, transitions whose
     episode ends at t+1 and expert pairs without a successor are left out."""
+    idm_balance: bool = False
+    """Train the inverse model on a class-balanced cross-entropy ("idm"): every action in
+    the batch weighs the same, however often the agent took it. Otherwise the replay fills
+    with the greedy action, which becomes the model's prior on the expert's ambiguous
+    pairs, which pull Q further toward it (docs/method.md)."""
 
 
 SEED_VMAPS = ("map", "loop", "batched")
@@ -427,7 +432,9 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
         valid = (1.0 - batch.terminated[:, 0]) * (1.0 - batch.truncated[:, 0])
     logits = idm.apply(params["idm"], x, x_last)  # [B, A]
     count = jnp.maximum(jnp.sum(valid), 1.0)
-    idm_loss = jnp.sum(valid * jax.vmap(losses.bc_loss)(logits, batch.action)) / count
+    ce = jax.vmap(losses.bc_loss)(logits, batch.action)
+    idm_loss = (losses.class_balanced_mean(ce, batch.action, cfg.num_actions, valid)
+                if cfg.idm_balance else jnp.sum(valid * ce) / count)
     idm_acc = jnp.sum(valid * (jnp.argmax(logits, -1) == batch.action)) / count
     if cfg.idm_frames == 3:  # only pairs (f, f+1) followed by a pair (f+1, f+2)
         starts = jnp.zeros(memory.frames.shape[0], bool).at[memory.pairs[:, 0]].set(True)

@@ -139,6 +139,28 @@ def bc_loss(logits_tm1: jax.Array, a_tm1: jax.Array) -> jax.Array:
     return -jax.nn.log_softmax(logits_tm1)[a_tm1]
 
 
+def class_balanced_mean(per_example: jax.Array, label: jax.Array, num_classes: int,
+                        weight: jax.Array | None = None) -> jax.Array:
+    """The mean over the classes present in the batch of each class's mean loss.
+
+    Args:
+      per_example: f32[B], a loss per example.
+      label: i32[B], each example's class.
+      num_classes: C.
+      weight: f32[B] of 0/1, which examples count (default: all).
+
+    Returns:
+      f32[], Σ_c [n_c > 0] mean_{i: label_i = c} loss_i / #{c: n_c > 0}, where n_c counts
+      the batch's (counted) examples of class c: every class present weighs the same.
+    """
+    chex.assert_rank([per_example, label], [1, 1])
+    chex.assert_equal_shape([per_example, label])
+    weight = jnp.ones_like(per_example) if weight is None else weight
+    counts = jnp.zeros(num_classes, per_example.dtype).at[label].add(weight)
+    w = weight / (jnp.maximum(counts[label], 1.0) * jnp.maximum(jnp.sum(counts > 0), 1))
+    return jnp.sum(jax.lax.stop_gradient(w) * per_example)
+
+
 def large_margin_loss(q_tm1: jax.Array, a_tm1: jax.Array, margin: float) -> jax.Array:
     """DQfD's supervised loss: max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), l = margin · [a ≠ a_E].
 

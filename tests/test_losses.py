@@ -166,3 +166,24 @@ class LargeMarginLossTest(chex.TestCase):
     def test_gradient_lowers_the_leader_and_raises_the_demonstrated(self):
         grad = jax.grad(losses.large_margin_loss)(jnp.array([1.0, 2.0, 3.0]), jnp.int32(0), 0.8)
         chex.assert_trees_all_close(grad, jnp.array([-1.0, 0.0, 1.0]))
+
+
+class ClassBalancedMeanTest(chex.TestCase):
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_every_present_class_weighs_the_same(self):
+        # Class 0 three times (losses 1, 2, 3), class 2 once (loss 10), class 1 absent.
+        loss = jnp.array([1.0, 2.0, 3.0, 10.0])
+        label = jnp.array([0, 0, 0, 2], jnp.int32)
+        mean = self.variant(losses.class_balanced_mean, static_argnums=2)(loss, label, 3)
+        chex.assert_trees_all_close(mean, (2.0 + 10.0) / 2, rtol=1e-6)
+        # One class only: the plain mean. A weight of 0 leaves an example out.
+        chex.assert_trees_all_close(losses.class_balanced_mean(loss, jnp.zeros(4, jnp.int32),
+                                                               3), 4.0, rtol=1e-6)
+        chex.assert_trees_all_close(losses.class_balanced_mean(
+            loss, label, 3, jnp.array([1.0, 1.0, 0.0, 1.0])), (1.5 + 10.0) / 2, rtol=1e-6)
+
+    def test_gradient_gives_the_rare_class_its_share(self):
+        label = jnp.array([0, 0, 0, 2], jnp.int32)
+        grad = jax.grad(losses.class_balanced_mean)(jnp.ones(4), label, 3)
+        chex.assert_trees_all_close(grad, jnp.array([1 / 6, 1 / 6, 1 / 6, 1 / 2]), rtol=1e-6)
