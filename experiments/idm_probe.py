@@ -110,7 +110,20 @@ def probe_labels(run_dir: str) -> dict:
         label.append(np.asarray(lab))
         greedy.append(np.asarray(gr))
     label, greedy = np.concatenate(label), np.concatenate(greedy)
-    return {"pairs": len(pairs), "expert_freq": (np.bincount(true, minlength=A) / len(true)),
+    # Is φ alive? Its units' zero fraction and spread over states, and Q's spread over
+    # actions, on 512 expert frames and 512 of the agent's own (its replay).
+    rep = load_replay(run_dir, trained)
+    agent = rep["frames"][0][np.flatnonzero(rep["valid"][0])]
+    alive = {}
+    for name, x in (("expert", frames[::max(1, len(frames) // 512)][:512]),
+                    ("agent", agent[::max(1, len(agent) // 512)][:512])):
+        phi = np.asarray(enc.apply(params["encoder"], x))
+        q = np.asarray(head.apply(params["q"], phi))
+        alive |= {f"phi_zero_frac_{name}": float(np.mean(phi == 0)),
+                  f"phi_std_over_states_{name}": float(phi.std(0).mean()),
+                  f"q_spread_over_actions_{name}": float((q.max(1) - q.min(1)).mean())}
+    return {**alive, "pairs": len(pairs),
+            "expert_freq": np.bincount(true, minlength=A) / len(true),
             "label_freq": np.bincount(label, minlength=A) / len(label),
             "greedy_freq": np.bincount(greedy, minlength=A) / len(greedy),
             "label_acc": float(np.mean(label == true)),
