@@ -90,14 +90,14 @@ def probe_labels(run_dir: str) -> dict:
     params = jax.tree.map(lambda x: x[0], trained.params)
     frames, pairs = np.asarray(trained.memory.frames), np.asarray(trained.memory.pairs)
     true = datasets.load_actions(trained.cfg.expert)
-    if lcfg.idm_frames == 3:  # the pairs (f, f+1) followed by (f+1, f+2), as in training
-        keep = np.isin(pairs[:, 1], pairs[:, 0])
+    if lcfg.idm_frames == 3:  # the pairs that training draws from
+        keep = np.asarray(learner.pairs_with_successor(jnp.asarray(pairs), len(frames)))
         pairs, true = pairs[keep], true[keep]
     idm, enc, head = learner._idm(lcfg), learner.encoder(lcfg), learner._head(lcfg)
 
     @jax.jit
     def label_and_greedy(s, s1, s2):
-        x, x_last = (s, s1) if lcfg.idm_frames == 2 else (jnp.concatenate([s, s1], -1), s2)
+        x, x_last = learner.idm_inputs(s, s1, s2 if lcfg.idm_frames == 3 else None)
         label = jnp.argmax(idm.apply(params["idm"], x, x_last), -1)
         greedy = jnp.argmax(head.apply(params["q"], enc.apply(params["encoder"], s)), -1)
         return label, greedy

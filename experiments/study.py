@@ -150,7 +150,9 @@ def evaluate_unit(cfg: Config, arm: str, results: Path, eval_episodes: int) -> b
     return True
 
 
-def run(args: Args) -> int:
+def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
+    """The stage's (task, arm, seed) units as `args` selects them and their configs, all
+    checked before any work; and the results directory."""
     tasks = parse_list(args.tasks, TASK_NAMES, "task")
     arms = parse_list(args.arms, tuple(ARMS), "arm")
     if args.stage not in STAGES:
@@ -163,23 +165,15 @@ def run(args: Args) -> int:
     except ValueError:
         raise ConfigError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     units = [(t, a, s) for t in tasks for s in seeds for a in arms]
-    # Every config is checked before any work.
     configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
                               expert_dir=Path(args.expert_dir)) for u in units}
-    results = Path(args.results)
-    done = [u for u in units if (unit_dir(results, *u) / "unit.json").exists()]
-    if args.command == "evaluate":
-        todo = [u for u in done if args.eval_episodes and not (
-            unit_dir(results, *u) / "eval_best.json").exists()]
-        print(f"[study] {args.stage}: {len(todo)} of {len(done)} finished units lack their "
-              "evaluations", flush=True)
-        for task, arm, seed in todo[:args.max_units or None]:
-            if not evaluate_unit(configs[(task, arm, seed)], arm, results, args.eval_episodes):
-                print(f"[study] {task} {arm} seed {seed}: no checkpoints in "
-                      f"{configs[(task, arm, seed)].run_dir}; skipped", flush=True)
-        return 0
-    todo = [u for u in units if u not in done]
-    print(f"[study] {args.stage}: {len(done)} of {len(units)} units done, "
+    return units, configs, Path(args.results)
+
+
+def run(args: Args) -> int:
+    units, configs, results = _units(args)
+    todo = [u for u in units if not (unit_dir(results, *u) / "unit.json").exists()]
+    print(f"[study] {args.stage}: {len(units) - len(todo)} of {len(units)} units done, "
           f"{len(todo)} to run", flush=True)
     for n, (task, arm, seed) in enumerate(todo[:args.max_units or None]):
         cfg = configs[(task, arm, seed)]
@@ -190,15 +184,29 @@ def run(args: Args) -> int:
     return 0
 
 
+def evaluate(args: Args) -> int:
+    units, configs, results = _units(args)
+    done = [u for u in units if (unit_dir(results, *u) / "unit.json").exists()]
+    todo = [u for u in done if args.eval_episodes
+            and not (unit_dir(results, *u) / "eval_best.json").exists()]
+    print(f"[study] {args.stage}: {len(todo)} of {len(done)} finished units lack their "
+          "evaluations", flush=True)
+    for u in todo[:args.max_units or None]:
+        if not evaluate_unit(configs[u], u[1], results, args.eval_episodes):
+            print(f"[study] {' '.join(map(str, u))}: no checkpoints in {configs[u].run_dir}; "
+                  "skipped", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv, prog="make study")
 
     def body():
-        if args.command not in ("run", "evaluate", "report"):
+        commands = {"run": run, "evaluate": evaluate, "report": lambda args: 0}
+        if args.command not in commands:
             raise ConfigError(f"unknown command {args.command!r}; choose run, evaluate or "
                               "report")
-        if args.command != "report":
-            run(args)
+        commands[args.command](args)
         study_report.write(Path(args.results), Path(args.out))
 
     return cli.exit_status(body)

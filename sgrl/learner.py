@@ -406,6 +406,19 @@ def _idm(cfg: LearnerConfig) -> InverseDynamics:
     return InverseDynamics(cfg.num_actions, cfg.hidden, block=cfg.backend.update_block)
 
 
+def idm_inputs(s: jax.Array, s1: jax.Array, s2: jax.Array | None = None):
+    """The inverse model's two inputs for a window of frames u8[B, h, w, 1]: (s, s1), or
+    with s2 (``idm_frames = 3``) the first two frames as channels and s2."""
+    return (s, s1) if s2 is None else (jnp.concatenate([s, s1], -1), s2)
+
+
+def pairs_with_successor(pairs: jax.Array, num_frames: int) -> jax.Array:
+    """bool[N]: pair (f, f+1) is followed by a pair (f+1, f+2), so frame f+2 is of the same
+    episode (``idm_frames = 3``); the pairs' order does not matter."""
+    starts = jnp.zeros(num_frames, bool).at[pairs[:, 0]].set(True)
+    return starts[pairs[:, 1]]
+
+
 def draw_expert_pairs(key: jax.Array, memory: Memory, n: int) -> jax.Array:
     """``n`` expert pairs i32[n, 2] (frame indices), uniform over the pairs ``memory.mask``
     allows (a single-seed memory), with replacement."""
@@ -424,28 +437,25 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     only; the labels are constants; the margin loss reaches φ and the Q head.
     """
     enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
-    if cfg.idm_frames == 2:
-        x, x_last = batch.obs, batch.obs_tp1
-        valid = jnp.ones(batch.action.shape, jnp.float32)
-    else:  # the first two frames as channels, then s_{t+2}
-        x, x_last = jnp.concatenate([batch.obs, batch.obs_tp1], -1), batch.obs_tp2
-        valid = (1.0 - batch.terminated[:, 0]) * (1.0 - batch.truncated[:, 0])
+    three = cfg.idm_frames == 3
+    x, x_last = idm_inputs(batch.obs, batch.obs_tp1, batch.obs_tp2 if three else None)
+    # With 3 frames, s_{t+2} exists where step t+1 is in the window.
+    valid = ((1.0 - batch.terminated[:, 0]) * (1.0 - batch.truncated[:, 0]) if three
+             else jnp.ones(batch.action.shape, jnp.float32))
     logits = idm.apply(params["idm"], x, x_last)  # [B, A]
     count = jnp.maximum(jnp.sum(valid), 1.0)
     ce = jax.vmap(losses.bc_loss)(logits, batch.action)
     idm_loss = (losses.class_balanced_mean(ce, batch.action, cfg.num_actions, valid)
                 if cfg.idm_balance else jnp.sum(valid * ce) / count)
     idm_acc = jnp.sum(valid * (jnp.argmax(logits, -1) == batch.action)) / count
-    if cfg.idm_frames == 3:  # only pairs (f, f+1) followed by a pair (f+1, f+2)
-        starts = jnp.zeros(memory.frames.shape[0], bool).at[memory.pairs[:, 0]].set(True)
-        memory = memory.replace(mask=memory.mask & starts[memory.pairs[:, 1]])
+    if three:
+        memory = memory.replace(mask=memory.mask & pairs_with_successor(memory.pairs,
+                                                                        memory.frames.shape[0]))
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
                               max(1, batch.obs.shape[0] // 2))
-    s_e, s_e1 = memory.frames[pairs[:, 0]], memory.frames[pairs[:, 1]]
-    if cfg.idm_frames == 2:
-        e, e_last = s_e, s_e1
-    else:
-        e, e_last = jnp.concatenate([s_e, s_e1], -1), memory.frames[pairs[:, 1] + 1]
+    s_e = memory.frames[pairs[:, 0]]
+    e, e_last = idm_inputs(s_e, memory.frames[pairs[:, 1]],
+                           memory.frames[pairs[:, 1] + 1] if three else None)
     label = jnp.argmax(idm.apply(sg(params["idm"]), e, e_last), -1).astype(jnp.int32)
     q_e = head.apply(params["q"], enc.apply(params["encoder"], s_e))
     margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, cfg.margin)

@@ -45,10 +45,12 @@ class Replay:
       seeds: one integer per seed; sampling uses `np.random.default_rng` per seed, so the
         batches of seed i do not depend on how many other seeds run beside it.
       streams: environments per seed, each with its own ring of `capacity / streams` slots.
+      with_tp2: also gather s_{t+2} into `Batch.obs_tp2` (only a learner with
+        `idm_frames = 3` reads it; the others are spared the copy).
     """
 
     def __init__(self, num_seeds: int, capacity: int, obs_shape: tuple[int, ...],
-                 n_step: int, seeds: list[int], streams: int = 1):
+                 n_step: int, seeds: list[int], streams: int = 1, with_tp2: bool = False):
         if streams < 1 or capacity % streams:
             raise ValueError(f"replay capacity {capacity} must split evenly over {streams} "
                              "stream(s) per seed")
@@ -60,6 +62,7 @@ class Replay:
         S, R, C = num_seeds, num_seeds * streams, capacity // streams
         self.num_seeds, self.streams, self.num_rows = S, streams, R
         self.capacity, self.n_step = C, n_step  # (capacity: slots per row)
+        self.with_tp2 = with_tp2
         self.frames = np.zeros((R, C, *obs_shape), np.uint8)
         self.action = np.zeros((R, C), np.int32)
         self.reward = np.zeros((R, C), np.float32)
@@ -180,7 +183,7 @@ class Replay:
             terminated=(term & live).astype(f32),
             truncated=((trunc | cut) & live).astype(f32),
             obs_tpn=self.frames[s2, (idx + last + 1) % C],
-            obs_tp2=self.frames[s2, (idx + 2) % C],
+            obs_tp2=self.frames[s2, (idx + 2) % C] if self.with_tp2 else None,
         )
 
     # ------------------------------------------------------------ checkpointing

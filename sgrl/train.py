@@ -328,7 +328,7 @@ class Run:
         self.lcfg = learner_config(cfg, int(train_envs.envs[0].action_space.n))
         self.learner = Learner(self.lcfg, self.memory, mesh)
         self.replay = Replay(len(self.seeds), cfg.replay_capacity, self.obs_shape, cfg.n_step,
-                             self.seeds, k)
+                             self.seeds, k, with_tp2=cfg.imitation == "idm" and cfg.idm_frames == 3)
         # One root key per seed, split by purpose: learner init, acting, evaluation.
         k_init, act_keys, eval_keys = jnp.stack(
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)

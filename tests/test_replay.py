@@ -155,3 +155,14 @@ def test_streams_are_rings_of_their_own_and_a_seed_samples_across_them():
     np.testing.assert_array_equal(one.sample(8).obs, same.sample(8).obs)
     with pytest.raises(ValueError, match="split evenly over 3 stream"):
         Replay(1, 32, OBS, 3, [0], streams=3)
+
+
+def test_s_tp2_is_gathered_only_when_asked():
+    plain, ahead = Replay(1, 32, OBS, 3, [0]), Replay(1, 32, OBS, 3, [0], with_tp2=True)
+    for buf in (plain, ahead):
+        _fill(buf, [(4, "term")])
+    assert plain.gather(np.array([[0, 1]])).obs_tp2 is None
+    # Frames 1..5 in slots 0..4: the window at slot k reads frame k + 3 two steps on.
+    b = ahead.gather(np.array([[0, 1]]))
+    np.testing.assert_array_equal(b.obs_tp2[0, :, 0, 0, 0], [3, 4])
+    np.testing.assert_array_equal(b.terminated[0, :, 0], [0, 0])  # step t+1 in the window
