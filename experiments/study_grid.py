@@ -66,6 +66,14 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "beyond-idm3-balanced": ("beyond-idm", {"idm_frames": 3, "idm_balance": True},
                              "as beyond-idm3, the inverse model trained class-balanced (the "
                              "agent's most frequent action is not its prior)"),
+    "beyond-idm3-balanced-td": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                               "imitation_scale": "td"},
+                                "as beyond-idm3-balanced, the margin loss in the TD loss's "
+                                "units (it outweighed TD and killed φ on defend_center)"),
+    "beyond-idm3-balanced-head": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                                 "margin_encoder": False},
+                                  "as beyond-idm3-balanced, the margin loss training the Q "
+                                  "head only: φ is TD's alone and cannot be silenced"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

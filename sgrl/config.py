@@ -14,7 +14,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from sgrl.kernels import BACKENDS
-from sgrl.learner import GUIDANCE_SCALES, GUIDANCE_SPACES, IMITATIONS, SUBGOALS, TPG_RETURNS, Method
+from sgrl.learner import (
+    GUIDANCE_SCALES,
+    GUIDANCE_SPACES,
+    IMITATION_SCALES,
+    IMITATIONS,
+    SUBGOALS,
+    TPG_RETURNS,
+    Method,
+)
 from sgrl.subgoals import SIMILARITIES
 
 # Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
@@ -240,6 +248,8 @@ def _check(cfg: Config) -> None:
         (cfg.idm_frames == 2 or cfg.n_step >= 2, "idm_frames",
          "3 needs n_step >= 2 (the replay window tells whether s_{t+2} exists)"),
         (cfg.margin >= 0, "margin", "must be >= 0"),
+        (cfg.imitation_scale in IMITATION_SCALES, "imitation_scale",
+         f"must be one of {IMITATION_SCALES}"),
         (cfg.huber_delta is None or cfg.huber_delta > 0, "huber_delta",
          "must be > 0 (or None for the squared loss)"),
         (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),

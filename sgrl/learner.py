@@ -45,8 +45,10 @@ GUIDANCE_SCALES = ("fixed", "reward")
 SUBGOALS = ("extract", "constant")
 GUIDANCE_SPACES = ("features", "pixels", "constant")
 IMITATIONS = ("none", "idm")
+IMITATION_SCALES = ("fixed", "td")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
-           "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss")
+           "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
+           "imitation_scale", "phi_dead_frac")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
 
 sg = jax.lax.stop_gradient
@@ -143,11 +145,21 @@ class Method:
     """λ of the large-margin loss on the labelled expert states ("idm")."""
     margin: float = 0.8
     """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
+    imitation_scale: str = "fixed"
+    """The large-margin loss's units ("idm"; ``IMITATION_SCALES``): "fixed", λ · J(Q; m)
+    (DQfD), or "td", λ c · J(Q; c m) with c = mean |clip(δ, ±huber_delta)| over the batch
+    (no gradient): the size of the TD loss's pull on Q per state, where J's pull is 1.
+    On basic (TD errors of tens) c ≈ 1 and nothing changes; on defend_center (errors of
+    ~0.2) the margin loss no longer outweighs TD several times over (docs/method.md)."""
     idm_frames: int = 2
     """How many consecutive frames the inverse model reads ("idm"): 2, (s_t, s_{t+1}); or
     3, (s_t, s_{t+1}, s_{t+2}), where an action shows one step late (defend_center's
     pistol fires on the frame after the press: docs/method.md). With 3, transitions whose
     episode ends at t+1 and expert pairs without a successor are left out."""
+    margin_encoder: bool = True
+    """The large-margin loss trains φ and the Q head ("idm"; DQfD); False: the Q head
+    only, on φ held constant, so that imitation cannot reshape, or silence, the
+    representation that TD learns (docs/method.md: on defend_center it did)."""
     idm_balance: bool = False
     """Train the inverse model on a class-balanced cross-entropy ("idm"): every action in
     the batch weighs the same, however often the agent took it. Otherwise the replay fills
@@ -370,7 +382,7 @@ def _ours_forward(params, state: TrainState, batch: Batch, memory: Memory, cfg: 
     target = _targets(cfg, hp, batch, q_tpn, guidance_weight(cfg, hp, batch))
     ret = _tpg_return(cfg, hp, batch, q_t, q_tpn)  # R_t, from the task reward alone
     d_t = sg((phi_t - phi_tp1) @ params["extractor"]["w_v"])  # realized direction, fixed
-    return dict(q_t=q_t, target=target, ret=ret, d_t=d_t, g_t=g_t, aux=aux)
+    return dict(q_t=q_t, target=target, ret=ret, d_t=d_t, g_t=g_t, aux=aux, phi_t=phi_t)
 
 
 def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
@@ -384,7 +396,8 @@ def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: Lea
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), tpg_loss=jnp.mean(tpg),
                           q_mean=jnp.mean(q_t), target_mean=jnp.mean(target),
                           g_norm=jnp.mean(aux["g_norm"]),
-                          g_zero_frac=jnp.mean(aux["g_norm"] == 0.0))
+                          g_zero_frac=jnp.mean(aux["g_norm"] == 0.0),
+                          phi_dead_frac=dead_fraction(f["phi_t"]))
 
 
 def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
@@ -396,10 +409,32 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
     td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
     loss, extra = jnp.mean(td), {}
     if cfg.imitation == "idm":
-        extra = _idm_imitation(params, state, batch, memory, cfg)
-        loss = loss + extra["idm_loss"] + cfg.imitation_weight * extra["margin_loss"]
+        q_a = jnp.take_along_axis(q_t, batch.action[:, None], -1)[:, 0]
+        scale = imitation_scale(cfg, target - q_a)
+        extra = _idm_imitation(params, state, batch, memory, cfg, scale)
+        loss = loss + extra["idm_loss"] + cfg.imitation_weight * scale * extra["margin_loss"]
+        extra["imitation_scale"] = scale
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
-                          target_mean=jnp.mean(target), **extra)
+                          target_mean=jnp.mean(target), phi_dead_frac=dead_fraction(phi_t),
+                          **extra)
+
+
+def dead_fraction(phi: jax.Array) -> jax.Array:
+    """f32[]: the fraction of φ's units that are 0 on every state of the batch f32[B, H]
+    (ReLU units that no state activates receive no gradient: they stay dead)."""
+    return jnp.mean(jnp.all(phi <= 0.0, axis=0))
+
+
+def imitation_scale(cfg: LearnerConfig, td_error: jax.Array) -> jax.Array:
+    """c of ``cfg.imitation_scale``, f32[] (no gradient): 1 ("fixed"), or the mean size of
+    the TD loss's gradient on Q, mean |clip(δ, ±huber_delta)| over the batch ("td")."""
+    if cfg.imitation_scale == "fixed":
+        return jnp.float32(1.0)
+    if cfg.imitation_scale == "td":
+        delta = jnp.inf if cfg.huber_delta is None else cfg.huber_delta
+        return sg(jnp.mean(jnp.minimum(jnp.abs(td_error), delta)))
+    raise ValueError(f"imitation_scale must be one of {IMITATION_SCALES}, "
+                     f"got {cfg.imitation_scale!r}")
 
 
 def _idm(cfg: LearnerConfig) -> InverseDynamics:
@@ -427,14 +462,16 @@ def draw_expert_pairs(key: jax.Array, memory: Memory, n: int) -> jax.Array:
 
 
 def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
-                   cfg: LearnerConfig):
+                   cfg: LearnerConfig, scale: jax.Array):
     """``imitation="idm"``: the inverse-dynamics loss on the agent's own transitions, and
-    the large-margin loss on expert states labelled by that model.
+    the large-margin loss on expert states labelled by that model, its margin
+    ``scale · cfg.margin`` (``imitation_scale``).
 
     The expert pairs, half a batch, are drawn inside the update, uniformly over the
     memory's allowed pairs, with ``fold_in(state.key, state.step)``: a function of the
     seed and the step. Gradients: the inverse-dynamics loss trains its own network
-    only; the labels are constants; the margin loss reaches φ and the Q head.
+    only; the labels are constants; the margin loss reaches the Q head, and φ unless
+    ``cfg.margin_encoder`` is False.
     """
     enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
     three = cfg.idm_frames == 3
@@ -457,16 +494,18 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     e, e_last = idm_inputs(s_e, memory.frames[pairs[:, 1]],
                            memory.frames[pairs[:, 1] + 1] if three else None)
     label = jnp.argmax(idm.apply(sg(params["idm"]), e, e_last), -1).astype(jnp.int32)
-    q_e = head.apply(params["q"], enc.apply(params["encoder"], s_e))
-    margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, cfg.margin)
+    enc_params = params["encoder"] if cfg.margin_encoder else sg(params["encoder"])
+    q_e = head.apply(params["q"], enc.apply(enc_params, s_e))
+    margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, scale * cfg.margin)
     return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin), idm_acc=idm_acc)
 
 
 def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
     del state, memory
-    logits = _head(cfg).apply(params["policy"], encoder(cfg).apply(params["encoder"], batch.obs))
+    phi = encoder(cfg).apply(params["encoder"], batch.obs)
+    logits = _head(cfg).apply(params["policy"], phi)
     loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
-    return loss, _metrics(loss=loss, bc_loss=loss)
+    return loss, _metrics(loss=loss, bc_loss=loss, phi_dead_frac=dead_fraction(phi))
 
 
 _LOSSES = {"ours": _ours_loss, "dqn": _dqn_loss, "lfd": _lfd_loss}

@@ -161,13 +161,14 @@ def class_balanced_mean(per_example: jax.Array, label: jax.Array, num_classes: i
     return jnp.sum(jax.lax.stop_gradient(w) * per_example)
 
 
-def large_margin_loss(q_tm1: jax.Array, a_tm1: jax.Array, margin: float) -> jax.Array:
+def large_margin_loss(q_tm1: jax.Array, a_tm1: jax.Array,
+                      margin: float | jax.Array) -> jax.Array:
     """DQfD's supervised loss: max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), l = margin · [a ≠ a_E].
 
     Args:
       q_tm1: f32[A], Q of a demonstrated state.
       a_tm1: i32[], the action demonstrated (or, for ``imitation="idm"``, inferred) there.
-      margin: how far above the other actions' Q the demonstrated one is pushed.
+      margin: how far above the other actions' Q the demonstrated one is pushed (f32[]).
 
     Returns:
       f32[], 0 once a_E leads every other action by the margin.

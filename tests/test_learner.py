@@ -384,12 +384,15 @@ IDM = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
                     imitation="idm", backend=kernels.backend())
 
 
-def test_imitation_gradient_routing_and_metrics(memory):
-    """idm: the inverse-dynamics loss trains its own network, the margin loss φ and Q; the
-    labels are constants (the margin loss never reaches the inverse-dynamics model)."""
-    state = init(jax.random.key(21), IDM, SHAPE)
+@pytest.mark.parametrize("margin_encoder", [True, False])
+def test_imitation_gradient_routing_and_metrics(memory, margin_encoder):
+    """idm: the inverse-dynamics loss trains its own network, the margin loss Q and (unless
+    margin_encoder is False) φ; the labels are constants (the margin loss never reaches
+    the inverse-dynamics model)."""
+    cfg = dataclasses.replace(IDM, margin_encoder=margin_encoder)
+    state = init(jax.random.key(21), cfg, SHAPE)
     assert set(state.params) == {"encoder", "q", "idm"}
-    loss = learner.make_loss(IDM)
+    loss = learner.make_loss(cfg)
     batch = make_batch(np.random.default_rng(21))
 
     def grad_of(params, term):
@@ -399,15 +402,51 @@ def test_imitation_gradient_routing_and_metrics(memory):
     assert _leaves_zero(idm["q"]) and _leaves_zero(idm["encoder"])
     assert not _leaves_zero(idm["idm"])
     assert _leaves_zero(margin["idm"]), "the labels must carry no gradient"
-    assert not _leaves_zero(margin["q"]) and not _leaves_zero(margin["encoder"])
-    assert _leaves_zero(td["idm"])
-    new, metrics = jax.jit(learner.make_update(IDM))(state, batch, memory)
+    assert not _leaves_zero(margin["q"])
+    assert _leaves_zero(margin["encoder"]) != margin_encoder
+    assert _leaves_zero(td["idm"]) and not _leaves_zero(td["encoder"])
+    new, metrics = jax.jit(learner.make_update(cfg))(state, batch, memory)
     assert set(metrics) == set(learner.METRICS)
     chex.assert_tree_all_finite((new.params, metrics))
     assert float(metrics["idm_loss"]) > 0 and 0.0 <= float(metrics["idm_acc"]) <= 1.0
     # The dqn learner without imitation has no such head.
     assert "idm" not in init(jax.random.key(21), dataclasses.replace(IDM, imitation="none"),
                              SHAPE).params
+
+
+def test_imitation_scale_is_the_size_of_the_td_losss_pull_on_q():
+    """"td": c = mean |clip(δ, ±huber_delta)|; "fixed": 1."""
+    err = jnp.array([0.1, -0.3, 5.0, -2.0])
+    td = dataclasses.replace(IDM, imitation_scale="td")
+    scale = functools.partial(learner.imitation_scale, td)
+    assert float(scale(err)) == pytest.approx((0.1 + 0.3 + 1.0 + 1.0) / 4)
+    assert float(learner.imitation_scale(
+        dataclasses.replace(IDM, imitation_scale="td", huber_delta=None), err)) == \
+        pytest.approx((0.1 + 0.3 + 5.0 + 2.0) / 4)
+    assert float(learner.imitation_scale(IDM, err)) == 1.0
+    with pytest.raises(ValueError, match="imitation_scale"):
+        learner.imitation_scale(dataclasses.replace(IDM, imitation_scale="reward"), err)
+
+
+@pytest.mark.parametrize("imitation_scale", ["fixed", "td"])
+def test_imitation_scale_weighs_and_sizes_the_margin_loss(memory, imitation_scale):
+    """loss = TD + inverse model + λ c J(Q; c m), c as ``imitation_scale`` says; with a
+    margin of c m, J stays ≤ its value at the margin m (c ≤ huber_delta = 1 here)."""
+    cfg = dataclasses.replace(IDM, imitation_scale=imitation_scale, imitation_weight=0.7)
+    state = init(jax.random.key(22), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(22))
+    _, m = jax.jit(learner.make_loss(cfg))(state.params, state, batch, memory)
+    c = float(m["imitation_scale"])
+    assert c == 1.0 if imitation_scale == "fixed" else 0.0 < c < 1.0
+    assert float(m["loss"]) == pytest.approx(
+        float(m["td_loss"] + m["idm_loss"]) + 0.7 * c * float(m["margin_loss"]), rel=1e-5)
+    _, fixed = jax.jit(learner.make_loss(IDM))(state.params, state, batch, memory)
+    assert float(m["margin_loss"]) <= float(fixed["margin_loss"]) + 1e-6
+
+
+def test_dead_fraction_counts_the_units_no_state_activates():
+    phi = jnp.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
+    assert float(learner.dead_fraction(phi)) == 0.5
 
 
 def test_expert_pairs_are_drawn_from_the_allowed_pairs_by_key(memory):
