@@ -40,7 +40,7 @@ from sgrl.tasks import TASK_NAMES
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
                "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm", "idm_acc",
-               "margin_loss")
+               "margin_loss", "imitation_scale", "phi_dead_frac")
 # (hypothesis, the arm whose change tests it, against which arm, the direction that
 # supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
 HYPOTHESES = (
@@ -67,6 +67,9 @@ HYPOTHESES = (
      "agent's own steps, make dqn faster", "beyond-idm", "dqn", +1),
     ("B6 ... with an inverse model that reads three frames", "beyond-idm3", "dqn", +1),
     ("B7 ... and trains class-balanced", "beyond-idm3-balanced", "dqn", +1),
+    ("B8 ... with the margin loss in the TD loss's units", "beyond-idm3-balanced-td", "dqn",
+     +1),
+    ("B9 ... with the margin loss on the Q head only", "beyond-idm3-balanced-head", "dqn", +1),
 )
 
 
