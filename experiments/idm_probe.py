@@ -13,7 +13,8 @@ Trains three inverse models offline on the replay of a finished run's newest che
 
 With ``--labels``, on a finished ``beyond-idm`` run instead: what its own inverse model
 says the expert did, against what the expert did (the dataset's actions, which training
-never reads), and what its Q does on the expert's states (latest parameters, seed 0):
+never reads), what its Q does on the expert's states and whether φ is alive (latest
+parameters, seed 0); on a ``dqn`` run, Q and φ only:
 
     python -m experiments.idm_probe runs/study/defend_center/beyond-idm/seed0 --labels
 """
@@ -57,7 +58,7 @@ class Args:
     steps: int = 300
     """Adam steps of batch 64 per model."""
     labels: bool = False
-    """Probe a beyond-idm run's own inverse model and Q on the expert's pairs instead."""
+    """Probe a beyond-idm (or dqn) run's own inverse model and Q on the expert's pairs."""
     models: str = "phi (s' fixed),phi (both),stacked"
     """Which inverse models to train (comma-separated)."""
     balanced: bool = False
@@ -79,28 +80,31 @@ def confusion(true: np.ndarray, pred: np.ndarray, num_actions: int) -> np.ndarra
 
 def probe_labels(run_dir: str) -> dict:
     """The inverse model's labels and Q's greedy actions on every expert pair, against
-    the expert's actions: confusion matrices, accuracies and per-action frequencies."""
+    the expert's actions: confusion matrices, accuracies and per-action frequencies; and
+    whether φ is alive. On a ``dqn`` run (no inverse model), Q and φ only."""
     from sgrl import datasets, learner
 
     trained = load_trained(run_dir)
-    if trained.lcfg.imitation != "idm":
-        raise SystemExit(f"{run_dir} is not a beyond-idm run (imitation "
-                         f"{trained.lcfg.imitation!r})")
     lcfg, A = trained.lcfg, trained.lcfg.num_actions
+    if lcfg.agent != "dqn":
+        raise SystemExit(f"{run_dir} is not a dqn or beyond-idm run (learner {lcfg.agent!r})")
+    has_idm = lcfg.imitation == "idm"
     params = jax.tree.map(lambda x: x[0], trained.params)
-    frames, pairs = np.asarray(trained.memory.frames), np.asarray(trained.memory.pairs)
+    expert = datasets.load_states(trained.cfg.expert)
+    frames, pairs = np.asarray(expert.frames), np.asarray(expert.pairs)
     true = datasets.load_actions(trained.cfg.expert)
-    if lcfg.idm_frames == 3:  # the pairs that training draws from
+    if has_idm and lcfg.idm_frames == 3:  # the pairs that training draws from
         keep = np.asarray(learner.pairs_with_successor(jnp.asarray(pairs), len(frames)))
         pairs, true = pairs[keep], true[keep]
-    idm, enc, head = learner._idm(lcfg), learner.encoder(lcfg), learner._head(lcfg)
+    enc, head = learner.encoder(lcfg), learner._head(lcfg)
 
     @jax.jit
     def label_and_greedy(s, s1, s2):
-        x, x_last = learner.idm_inputs(s, s1, s2 if lcfg.idm_frames == 3 else None)
-        label = jnp.argmax(idm.apply(params["idm"], x, x_last), -1)
         greedy = jnp.argmax(head.apply(params["q"], enc.apply(params["encoder"], s)), -1)
-        return label, greedy
+        if not has_idm:
+            return greedy, greedy
+        x, x_last = learner.idm_inputs(s, s1, s2 if lcfg.idm_frames == 3 else None)
+        return jnp.argmax(learner._idm(lcfg).apply(params["idm"], x, x_last), -1), greedy
 
     label, greedy = [], []
     for i in range(0, len(pairs), 256):
@@ -110,8 +114,9 @@ def probe_labels(run_dir: str) -> dict:
         label.append(np.asarray(lab))
         greedy.append(np.asarray(gr))
     label, greedy = np.concatenate(label), np.concatenate(greedy)
-    # Is φ alive? Its units' zero fraction and spread over states, and Q's spread over
-    # actions, on 512 expert frames and 512 of the agent's own (its replay).
+    # Is φ alive? Its units' zero fraction, the fraction of units 0 on every state, its
+    # spread over states, and Q's spread over actions, on 512 expert frames and 512 of
+    # the agent's own (its replay).
     rep = load_replay(run_dir, trained)
     agent = rep["frames"][0][np.flatnonzero(rep["valid"][0])]
     alive = {}
@@ -120,17 +125,20 @@ def probe_labels(run_dir: str) -> dict:
         phi = np.asarray(enc.apply(params["encoder"], x))
         q = np.asarray(head.apply(params["q"], phi))
         alive |= {f"phi_zero_frac_{name}": float(np.mean(phi == 0)),
+                  f"phi_dead_frac_{name}": float(np.mean(np.all(phi <= 0, axis=0))),
                   f"phi_std_over_states_{name}": float(phi.std(0).mean()),
                   f"q_spread_over_actions_{name}": float((q.max(1) - q.min(1)).mean())}
-    return {**alive, "pairs": len(pairs),
-            "expert_freq": np.bincount(true, minlength=A) / len(true),
-            "label_freq": np.bincount(label, minlength=A) / len(label),
-            "greedy_freq": np.bincount(greedy, minlength=A) / len(greedy),
-            "label_acc": float(np.mean(label == true)),
-            "greedy_vs_expert": float(np.mean(greedy == true)),
-            "greedy_vs_label": float(np.mean(greedy == label)),
-            "label_confusion": confusion(true, label, A),
-            "greedy_confusion": confusion(true, greedy, A)}
+    out = {**alive, "pairs": len(pairs),
+           "expert_freq": np.bincount(true, minlength=A) / len(true),
+           "greedy_freq": np.bincount(greedy, minlength=A) / len(greedy),
+           "greedy_vs_expert": float(np.mean(greedy == true)),
+           "greedy_confusion": confusion(true, greedy, A)}
+    if has_idm:
+        out |= {"label_freq": np.bincount(label, minlength=A) / len(label),
+                "label_acc": float(np.mean(label == true)),
+                "greedy_vs_label": float(np.mean(greedy == label)),
+                "label_confusion": confusion(true, label, A)}
+    return out
 
 
 def main(args: Args) -> None:
