@@ -13,11 +13,15 @@ on the same code, seeds and expert data.
 3-seed runs (`results/cpu_3seeds_runs`) `dqn` first scored above 0 on basic at epochs
 17, 23 and 24, so 30 epochs cover the part of the curve where "faster" is decided.
 
-**One unit at a time.** Two units side by side on the 2 cores each ran 4–5 × slower
-than alone (an `ours` epoch of basic: 12 s alone, 45–60 s beside another unit, the
-`epoch_time`s of `results/study/basic/*/seed0`): both processes' thread pools spin
-for the same cores. A grid therefore runs its units in turn, and a test run beside a
-unit slows it the same way.
+**Two units side by side, one core each.** Two units whose thread pools share both
+cores ran 4–5 × slower each than alone (an `ours` epoch of basic: 12 s alone, 45–60 s
+beside another unit). Pinned to a core each with one thread, they do not fight: in a
+3-epoch `dqn` run of basic (`cpu` preset), 100 updates took 18.4 s alone on 2 threads and
+31 s each for two runs side by side on a core each, 1.19 × the throughput, with
+`metrics.jsonl` bitwise the same as the 2-thread run's. So a grid can run as two
+`make study` processes over disjoint units, each under
+`taskset -c K env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`.
+A test run beside a unit still slows it 2–3 ×.
 """
 
 from __future__ import annotations
@@ -74,6 +78,14 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                                  "margin_encoder": False},
                                   "as beyond-idm3-balanced, the margin loss training the Q "
                                   "head only: φ is TD's alone and cannot be silenced"),
+    "dqn-ln": ("dqn", {"phi_norm": "layer"},
+               "a control for B10: dqn with φ = ReLU(LayerNorm(dense)) (beyond the paper)"),
+    "beyond-idm3-balanced-td-ln": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                                  "imitation_scale": "td",
+                                                  "phi_norm": "layer"},
+                                   "as beyond-idm3-balanced-td, φ = ReLU(LayerNorm(dense)): "
+                                   "most of φ's units no longer die (phi_dead_frac 0.8–0.9 "
+                                   "in -td and in dqn)"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

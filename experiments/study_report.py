@@ -70,6 +70,10 @@ HYPOTHESES = (
     ("B8 ... with the margin loss in the TD loss's units", "beyond-idm3-balanced-td", "dqn",
      +1),
     ("B9 ... with the margin loss on the Q head only", "beyond-idm3-balanced-head", "dqn", +1),
+    ("B10 a LayerNorm that keeps φ's units alive makes dqn faster", "dqn-ln", "dqn", +1),
+    ("B11 ... and B8's successor faster than dqn", "beyond-idm3-balanced-td-ln", "dqn", +1),
+    ("B12 ... and faster than B8's successor without it", "beyond-idm3-balanced-td-ln",
+     "beyond-idm3-balanced-td", +1),
 )
 
 

@@ -46,6 +46,7 @@ SUBGOALS = ("extract", "constant")
 GUIDANCE_SPACES = ("features", "pixels", "constant")
 IMITATIONS = ("none", "idm")
 IMITATION_SCALES = ("fixed", "td")
+PHI_NORMS = ("none", "layer")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
            "imitation_scale", "phi_dead_frac")
@@ -120,6 +121,11 @@ class Method:
     control arm; the extractor is then unused and TPG is 0)."""
     hidden: int = 64
     """H, the width of φ."""
+    phi_norm: str = "none"
+    """Beyond the paper (``PHI_NORMS``): "none" (the paper's φ = ReLU(dense)), or "layer",
+    φ = ReLU(LayerNorm(dense)). Without it most of φ's ReLU units end up 0 on every state
+    (``phi_dead_frac`` 0.7–0.9 in ``dqn`` too) and never receive a gradient again; with
+    it each state activates about half of them (docs/method.md)."""
     key_dim: int = 16
     """K, the dimension of keys k_i = W^k φ(ŝ_i)."""
     value_dim: int = 8
@@ -264,7 +270,7 @@ def encoder(cfg: LearnerConfig, part: str = "update") -> Encoder:
     "refresh" (the same parameters and function in each)."""
     blocks = {"update": cfg.backend.update_block, "act": cfg.backend.act_block,
               "refresh": cfg.backend.refresh_block}
-    return Encoder(hidden=cfg.hidden, block=blocks[part])
+    return Encoder(hidden=cfg.hidden, block=blocks[part], norm=cfg.phi_norm)
 
 
 def _head(cfg: LearnerConfig):

@@ -66,6 +66,10 @@ class Encoder(nn.Module):
         ``conv_pool_block``, XLA's reference). ``sgrl.kernels.convs.make_block`` gives
         the faster formulations; every block takes the same parameters.
       dtype: compute dtype of the convolutions (parameters stay f32).
+      norm: "none" (the paper) or "layer": a LayerNorm on the dense layer's output
+        before its ReLU (beyond the paper), so that every state activates about half
+        of the H units and no shared shift of the pre-activations can switch them all
+        off (``Method.phi_norm``).
     """
 
     hidden: int = 64
@@ -73,6 +77,7 @@ class Encoder(nn.Module):
     channels: Sequence[int] = (32, 32, 64)
     kernels: Sequence[int] = (5, 3, 2)
     dtype: jnp.dtype = jnp.float32
+    norm: str = "none"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -80,8 +85,12 @@ class Encoder(nn.Module):
         x = obs.astype(self.dtype) / 255.0
         for i, (ch, k) in enumerate(zip(self.channels, self.kernels, strict=True)):
             x = ConvBlock(ch, k, self.block, name=f"conv{i}")(x)
-        x = x.reshape(x.shape[0], -1).astype(jnp.float32)
-        return nn.relu(nn.Dense(self.hidden, name="dense")(x))
+        x = nn.Dense(self.hidden, name="dense")(x.reshape(x.shape[0], -1).astype(jnp.float32))
+        if self.norm == "layer":
+            x = nn.LayerNorm(name="norm")(x)
+        elif self.norm != "none":
+            raise ValueError(f"Encoder.norm must be 'none' or 'layer', got {self.norm!r}")
+        return nn.relu(x)
 
 
 class FactorizedQ(nn.Module):

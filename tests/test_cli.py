@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
     (["smoke", "--expert", "/nonexistent/x.npz"], "make expert TASK=basic"),
     (["smoke", "--kernels", "fast"], "--kernels must be one of ('auto', 'native', 'seed', "
      "'xla')"),
+    (["smoke", "--phi-norm", "batch"], "--phi-norm must be one of ('none', 'layer')"),
 ])
 def test_bad_input_exits_2_with_a_message_and_writes_nothing(argv, message, tmp_path, capsys):
     run = tmp_path / "run"

@@ -106,6 +106,9 @@ def test_every_arm_resolves_to_its_own_choices():
     assert cfgs["ours-l2"].similarity == "l2" and cfgs["ours"].similarity == "dot"
     assert cfgs["ours-const-g"].subgoal == "constant" and cfgs["ours-const-g"].beta == 0.0
     assert cfgs["ours-no-guidance"].beta == 0.0 and cfgs["ours-frozen"].tpg_weight == 0.0
+    assert cfgs["dqn-ln"].phi_norm == "layer" and cfgs["dqn"].phi_norm == "none"
+    ln = cfgs["beyond-idm3-balanced-td-ln"]
+    assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm", "td", "layer")
     assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
