@@ -80,6 +80,11 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                   "head only: φ is TD's alone and cannot be silenced"),
     "dqn-ln": ("dqn", {"phi_norm": "layer"},
                "a control for B10: dqn with φ = ReLU(LayerNorm(dense)) (beyond the paper)"),
+    "beyond-idm3-balanced-ln": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                               "phi_norm": "layer"},
+                                "as beyond-idm3-balanced (DQfD's full-strength margin loss), "
+                                "φ = ReLU(LayerNorm(dense)): can imitation that killed φ "
+                                "pay once φ cannot die?"),
     "beyond-idm3-balanced-td-ln": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
                                                   "imitation_scale": "td",
                                                   "phi_norm": "layer"},

@@ -74,6 +74,8 @@ HYPOTHESES = (
     ("B11 ... and B8's successor faster than dqn", "beyond-idm3-balanced-td-ln", "dqn", +1),
     ("B12 ... and faster than B8's successor without it", "beyond-idm3-balanced-td-ln",
      "beyond-idm3-balanced-td", +1),
+    ("B13 with φ kept alive, the full-strength margin loss makes dqn faster",
+     "beyond-idm3-balanced-ln", "dqn", +1),
 )
 
 

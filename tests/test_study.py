@@ -109,6 +109,8 @@ def test_every_arm_resolves_to_its_own_choices():
     assert cfgs["dqn-ln"].phi_norm == "layer" and cfgs["dqn"].phi_norm == "none"
     ln = cfgs["beyond-idm3-balanced-td-ln"]
     assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm", "td", "layer")
+    full = cfgs["beyond-idm3-balanced-ln"]
+    assert (full.imitation_scale, full.phi_norm, full.idm_frames) == ("fixed", "layer", 3)
     assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
