@@ -16,9 +16,11 @@ on the same code, seeds and expert data.
 **Two units side by side, one core each.** Two units whose thread pools share both
 cores ran 4–5 × slower each than alone (an `ours` epoch of basic: 12 s alone, 45–60 s
 beside another unit). Pinned to a core each with one thread, they do not fight: in a
-3-epoch `dqn` run of basic (`cpu` preset), 100 updates took 18.4 s alone on 2 threads and
-31 s each for two runs side by side on a core each, 1.19 × the throughput, with
-`metrics.jsonl` bitwise the same as the 2-thread run's. So a grid can run as two
+3-epoch `dqn` run of basic (`python -m experiments.exp cpu --task basic --agent dqn
+--seeds 1 --epochs 3 --run-dir DIR`, the `update_time` of its last two epochs), 100
+updates took 18.4 s alone on 2 threads and 31 s each for two runs side by side on a core
+each, 1.19 × the throughput, with `metrics.jsonl` bitwise the same as the 2-thread run's
+(every key but times and rates). So a grid can run as two
 `make study` processes over disjoint units, each under
 `taskset -c K env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`.
 A test run beside a unit still slows it 2–3 ×.
