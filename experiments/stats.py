@@ -37,6 +37,16 @@ def welch_interval(a, b, confidence: float = 0.95) -> tuple[float, float, float]
     return float(ci.low), float(ci.high), float(res.pvalue)
 
 
+def welch_t(a, b) -> float:
+    """Welch's t statistic of mean(a) − mean(b), (mean(a) − mean(b)) / √(s²_a/n_a + s²_b/n_b);
+    NaN with < 2 per group, ±inf (or 0) where neither group has any spread."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    d, se = a.mean() - b.mean(), math.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    return float(d / se) if se > 0 else (0.0 if d == 0 else math.copysign(math.inf, d))
+
+
 def permutation_p(a, b, reps: int = 100_000, seed: int = 0) -> tuple[float, str]:
     """Two-sided permutation p-value of mean(a) − mean(b), and "exact" or "monte carlo"."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -69,6 +79,7 @@ def difference(a, b, seed: int = 0) -> dict:
     p_perm, kind = permutation_p(a, b, seed=seed)
     return {"n_a": len(a), "n_b": len(b), "mean_a": float(a.mean()), "mean_b": float(b.mean()),
             "diff": float(a.mean() - b.mean()), "welch_ci95": [lo, hi], "welch_p": p_welch,
+            "welch_t": welch_t(a, b),
             "perm_p": p_perm, "perm": kind,
             "bootstrap_ci95": list(bootstrap_interval(a, b, seed=seed))}
 

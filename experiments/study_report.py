@@ -78,6 +78,27 @@ HYPOTHESES = (
      "beyond-idm3-balanced-ln", "dqn", +1),
 )
 
+SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
+"""The configurations one of which the confirmation stage trains on both tasks
+(docs/method.md, "How the one successor is chosen")."""
+SUCCESSOR_STAGE = "screen"
+
+
+def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
+    """The rule, fixed before its data: for each candidate, Welch's t of its screening AUCs
+    against ``dqn``'s on each of ``TASKS``; the successor is the candidate whose smaller t
+    is the larger ("chosen" None until every candidate has ≥ 2 seeds on every task)."""
+    worst: dict[str, Any] = {}
+    for arm in SUCCESSOR_CANDIDATES:
+        ts = {t: stats.welch_t([u["auc"] for u in by.get((SUCCESSOR_STAGE, t, arm), [])],
+                               [u["auc"] for u in by.get((SUCCESSOR_STAGE, t, "dqn"), [])])
+              for t in TASKS}
+        n = {t: len(by.get((SUCCESSOR_STAGE, t, arm), [])) for t in TASKS}
+        worst[arm] = dict(welch_t=ts, n=n, worst=min(ts.values()))
+    ready = all(np.isfinite(v["worst"]) for v in worst.values())
+    chosen = max(worst, key=lambda a: worst[a]["worst"]) if ready else None
+    return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen}
+
 
 def stage_of(seed: int) -> str:
     return next((name for name, seeds in STAGES.items() if seed in seeds), "other")
@@ -207,7 +228,8 @@ def build(results: Path) -> dict[str, Any]:
                        else "contradicted" if all(sig) and not any(up) else "open")
             verdicts.append(dict(stage=stage, hypothesis=text, arm=arm, against=base,
                                  verdict=verdict, auc=per_task))
-    return {"units": units, "table": table, "verdicts": verdicts, "tables": paper_tables(by)}
+    return {"units": units, "table": table, "verdicts": verdicts, "successor": successor(by),
+            "tables": paper_tables(by)}
 
 
 def _num(x: float, fmt: str) -> str:
@@ -280,7 +302,23 @@ def markdown(report: dict[str, Any]) -> str:
             out += ["", "H5 (runs too short and too few) is not an arm: the confirmation "
                     "stage's 10 seeds answer its second half; its first needs a longer "
                     "schedule.", ""]
-    return "\n".join(out + tables_markdown(report["tables"])) + "\n"
+    return "\n".join(out + successor_markdown(report["successor"])
+                     + tables_markdown(report["tables"])) + "\n"
+
+
+def successor_markdown(s: dict[str, Any]) -> list[str]:
+    out = [f"## The successor (the rule of docs/method.md, on stage `{s['stage']}`)", "",
+           "Welch's t of each candidate's AUC against `dqn`'s, per task (n = the "
+           "candidate's seeds); the successor is the candidate whose smaller t is larger.",
+           "", "| candidate | " + " | ".join(f"t, {t}" for t in TASKS) + " | smaller t |",
+           "|---|" + "---:|" * (len(TASKS) + 1)]
+    for arm, c in s["candidates"].items():
+        out.append(f"| `{arm}` | " + " | ".join(
+            f"{_num(c['welch_t'][t], '+.2f')} (n={c['n'][t]})" for t in TASKS)
+            + f" | {_num(c['worst'], '+.2f')} |")
+    out += ["", f"Successor: `{s['chosen']}`." if s["chosen"] else
+            "Successor: not yet (a candidate lacks 2 seeds on a task).", ""]
+    return out
 
 
 def _cell(e: dict | None, task: str) -> str:

@@ -89,6 +89,31 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     assert "| dqn | 14.50 ± 0.96 (n=10) |" in text and "| paper: dqn | 82.5 |" in text
 
 
+def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
+    td, ln = study_report.SUCCESSOR_CANDIDATES
+    aucs = {"dqn": ([0.0, 1.0, 2.0], [0.0, 1.0, 2.0]),
+            td: ([20.0, 21.0, 23.0], [-1.0, 0.5, 1.0]),  # far ahead on one task, behind on one
+            ln: ([2.0, 3.0, 5.0], [1.5, 2.0, 4.0])}  # ahead on both, by less
+    for arm, per_task in aucs.items():
+        for task, values in zip(study.TASKS, per_task, strict=True):
+            for seed, v in enumerate(values):  # the screening seeds, 0-2
+                _write_unit(tmp_path, task, arm, seed, [v] * 4)
+    s = study_report.build(tmp_path)["successor"]
+    t = s["candidates"][td]["welch_t"][study.TASKS[1]]
+    a, b = np.array(aucs[td][1]), np.array(aucs["dqn"][1])
+    assert t == pytest.approx((a.mean() - b.mean())
+                              / math.sqrt(a.var(ddof=1) / 3 + b.var(ddof=1) / 3))
+    assert s["candidates"][td]["worst"] == pytest.approx(t)
+    assert s["chosen"] == ln
+    assert f"Successor: `{ln}`." in study_report.markdown(study_report.build(tmp_path))
+    # With one seed of a candidate on a task, no t exists there and nothing is chosen yet.
+    for seed in (1, 2):
+        for f in (tmp_path / study.TASKS[0] / ln / f"seed{seed}").iterdir():
+            f.unlink()
+        (tmp_path / study.TASKS[0] / ln / f"seed{seed}").rmdir()
+    assert study_report.build(tmp_path)["successor"]["chosen"] is None
+
+
 def test_bad_study_arguments_exit_2_with_the_fix():
     for args, needle in ((["run", "--arms", "nosucharm"], "unknown arm"),
                          (["run", "--stage", "nosuch"], "unknown stage"),
