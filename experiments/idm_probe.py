@@ -125,7 +125,7 @@ def probe_labels(run_dir: str) -> dict:
         phi = np.asarray(enc.apply(params["encoder"], x))
         q = np.asarray(head.apply(params["q"], phi))
         alive |= {f"phi_zero_frac_{name}": float(np.mean(phi == 0)),
-                  f"phi_dead_frac_{name}": float(np.mean(np.all(phi <= 0, axis=0))),
+                  f"phi_dead_frac_{name}": float(learner.dead_fraction(phi)),
                   f"phi_std_over_states_{name}": float(phi.std(0).mean()),
                   f"q_spread_over_actions_{name}": float((q.max(1) - q.min(1)).mean())}
     out = {**alive, "pairs": len(pairs),
