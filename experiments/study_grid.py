@@ -24,6 +24,18 @@ each, 1.19 × the throughput, with `metrics.jsonl` bitwise the same as the 2-thr
 `make study` processes over disjoint units, each under
 `taskset -c K env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`.
 A test run beside a unit still slows it 2–3 ×.
+
+**The confirmation stage** trains `dqn` and the successor the screening chose
+(``SUCCESSOR_CANDIDATES``; `results/study.md`, "The successor") on seeds 10–19 of both
+tasks, one task per core:
+
+    taskset -c 0 env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false \
+      make study STAGE=confirm ARGS="--tasks basic --arms dqn,beyond-idm3-balanced-td-ln"
+    taskset -c 1 env ... ARGS="--tasks defend_center --arms dqn,beyond-idm3-balanced-td-ln"
+
+Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `unit.json`)
+8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
+15.7–17.3 min for `ours` on basic.
 """
 
 from __future__ import annotations
@@ -98,8 +110,12 @@ STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")
 """The study's tasks: its hypotheses are tested on both. The paper's tables take the
 confirmation stage's units of any of the five tasks (`sgrl.tasks.TASK_NAMES`)."""
-TABLE_ARMS = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data", "beyond-idm")
-"""The rows of the paper's Table 1 in the report, in this order (the paper's agents, then
-the successor beyond it)."""
+TABLE_ARMS = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data")
+"""The paper's rows of Table 1 in the report, in this order; the successor that
+``SUCCESSOR_CANDIDATES``' rule chooses follows them."""
+SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
+"""The configurations beyond the paper one of which the confirmation stage trains on both
+tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
+one successor is chosen") to the screening units."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

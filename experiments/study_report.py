@@ -33,7 +33,7 @@ import numpy as np
 
 from experiments import stats
 from experiments.report import ANCHORS, PAPER_TABLE1, PAPER_TABLE2, digits_of, iqm, mean_se
-from experiments.study_grid import ARMS, STAGES, TABLE_ARMS, TASKS
+from experiments.study_grid import ARMS, STAGES, SUCCESSOR_CANDIDATES, TABLE_ARMS, TASKS
 from sgrl.logs import read_metrics
 from sgrl.tasks import TASK_NAMES
 
@@ -78,9 +78,6 @@ HYPOTHESES = (
      "beyond-idm3-balanced-ln", "dqn", +1),
 )
 
-SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
-"""The configurations one of which the confirmation stage trains on both tasks
-(docs/method.md, "How the one successor is chosen")."""
 SUCCESSOR_STAGE = "screen"
 
 
@@ -171,9 +168,11 @@ def _entry(us: list[dict], value) -> dict[str, Any] | None:
             "per_seed": [v for _, v in have]}
 
 
-def paper_tables(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
-    """Table 1 (best model; `ours`' self-taught policy), Table 2 (`ours` with part of its
-    memory) and the learning speed against `dqn`, from `TABLE_STAGE`'s units."""
+def paper_tables(by: dict[tuple[str, str, str], list[dict]],
+                 successor: str | None = None) -> dict[str, Any]:
+    """Table 1 (best model of `TABLE_ARMS` and of `successor`; `ours`' self-taught policy),
+    Table 2 (`ours` with part of its memory) and the learning speed against `dqn`, from
+    `TABLE_STAGE`'s units."""
     stage = TABLE_STAGE
     tasks = [t for t in TASK_NAMES if any(k[:2] == (stage, t) for k in by)]
 
@@ -185,7 +184,8 @@ def paper_tables(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
                 out[name] = {t: c for t, c in cells_.items() if c}
         return out
 
-    table1 = rows([(a, a, lambda u: u.get("best")) for a in TABLE_ARMS]
+    table1 = rows([(a, a, lambda u: u.get("best"))
+                   for a in TABLE_ARMS + ((successor,) if successor else ())]
                   + [("ours, self-taught μ (no memory)", "ours", lambda u: u.get("selfteach"))])
     table2 = rows([(f"ours, {float(k):.0%} of memory", "ours",
                     lambda u, k=k: u.get("dropout", {}).get(k)) for k in ("1.0", "0.5", "0.1")]
@@ -228,8 +228,9 @@ def build(results: Path) -> dict[str, Any]:
                        else "contradicted" if all(sig) and not any(up) else "open")
             verdicts.append(dict(stage=stage, hypothesis=text, arm=arm, against=base,
                                  verdict=verdict, auc=per_task))
-    return {"units": units, "table": table, "verdicts": verdicts, "successor": successor(by),
-            "tables": paper_tables(by)}
+    chosen = successor(by)
+    return {"units": units, "table": table, "verdicts": verdicts, "successor": chosen,
+            "tables": paper_tables(by, chosen["chosen"])}
 
 
 def _num(x: float, fmt: str) -> str:

@@ -106,6 +106,11 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     assert s["candidates"][td]["worst"] == pytest.approx(t)
     assert s["chosen"] == ln
     assert f"Successor: `{ln}`." in study_report.markdown(study_report.build(tmp_path))
+    # The chosen successor, and only it, joins the paper's agents in Table 1.
+    for arm in (td, ln):
+        _write_unit(tmp_path, study.TASKS[0], arm, 10, [0.0] * 4, best=7.0)
+    table1 = study_report.build(tmp_path)["tables"]["table1"]
+    assert table1[ln][study.TASKS[0]]["mean"] == 7.0 and td not in table1
     # With one seed of a candidate on a task, no t exists there and nothing is chosen yet.
     for seed in (1, 2):
         for f in (tmp_path / study.TASKS[0] / ln / f"seed{seed}").iterdir():
