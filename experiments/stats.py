@@ -38,13 +38,15 @@ def welch_interval(a, b, confidence: float = 0.95) -> tuple[float, float, float]
 
 
 def welch_t(a, b) -> float:
-    """Welch's t statistic of mean(a) − mean(b), (mean(a) − mean(b)) / √(s²_a/n_a + s²_b/n_b);
+    """Welch's t statistic of mean(a) − mean(b) (the ``ttest_ind`` of ``welch_interval``);
     NaN with < 2 per group, ±inf (or 0) where neither group has any spread."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) < 2 or len(b) < 2:
         return math.nan
-    d, se = a.mean() - b.mean(), math.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
-    return float(d / se) if se > 0 else (0.0 if d == 0 else math.copysign(math.inf, d))
+    if np.var(a) == 0 and np.var(b) == 0:
+        d = float(a.mean() - b.mean())
+        return 0.0 if d == 0 else math.copysign(math.inf, d)
+    return float(stats.ttest_ind(a, b, equal_var=False).statistic)
 
 
 def permutation_p(a, b, reps: int = 100_000, seed: int = 0) -> tuple[float, str]:

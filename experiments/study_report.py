@@ -85,13 +85,14 @@ def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
     """The rule, fixed before its data: for each candidate, Welch's t of its screening AUCs
     against ``dqn``'s on each of ``TASKS``; the successor is the candidate whose smaller t
     is the larger ("chosen" None until every candidate has ≥ 2 seeds on every task)."""
+    def aucs(task, arm):
+        return [u["auc"] for u in by.get((SUCCESSOR_STAGE, task, arm), [])]
+
     worst: dict[str, Any] = {}
     for arm in SUCCESSOR_CANDIDATES:
-        ts = {t: stats.welch_t([u["auc"] for u in by.get((SUCCESSOR_STAGE, t, arm), [])],
-                               [u["auc"] for u in by.get((SUCCESSOR_STAGE, t, "dqn"), [])])
-              for t in TASKS}
-        n = {t: len(by.get((SUCCESSOR_STAGE, t, arm), [])) for t in TASKS}
-        worst[arm] = dict(welch_t=ts, n=n, worst=min(ts.values()))
+        ts = {t: stats.welch_t(aucs(t, arm), aucs(t, "dqn")) for t in TASKS}
+        worst[arm] = dict(welch_t=ts, n={t: len(aucs(t, arm)) for t in TASKS},
+                          worst=min(ts.values()))
     ready = all(np.isfinite(v["worst"]) for v in worst.values())
     chosen = max(worst, key=lambda a: worst[a]["worst"]) if ready else None
     return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen}

@@ -3,6 +3,7 @@ one real unit end to end (train, copy, skip on the second call)."""
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -113,9 +114,7 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     assert table1[ln][study.TASKS[0]]["mean"] == 7.0 and td not in table1
     # With one seed of a candidate on a task, no t exists there and nothing is chosen yet.
     for seed in (1, 2):
-        for f in (tmp_path / study.TASKS[0] / ln / f"seed{seed}").iterdir():
-            f.unlink()
-        (tmp_path / study.TASKS[0] / ln / f"seed{seed}").rmdir()
+        shutil.rmtree(tmp_path / study.TASKS[0] / ln / f"seed{seed}")
     assert study_report.build(tmp_path)["successor"]["chosen"] is None
 
 
