@@ -178,3 +178,15 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
         per_action = out[f"guidance_by_action_{space}"]
         assert len(per_action) <= 4 and all(-1 <= x <= 1 for x in per_action if x == x)
         assert all(-1 <= x <= 1 for x in out[f"guidance_expert_{space}"] if x == x)
+
+
+def test_turn_reversals_tell_a_sweep_from_a_jitter():
+    from experiments.policy_probe import reversals
+
+    turns = ("TURN_LEFT", "TURN_RIGHT", "ATTACK")  # action 1 left, 2 right, 3 attack
+    assert reversals(turns, np.array([1, 3, 1, 0, 1, 1])) == 0.0  # one way, shots between
+    assert reversals(turns, np.array([1, 2, 3, 1, 2])) == 1.0  # every turn undoes the last
+    assert reversals(turns, np.array([1, 1, 2, 2])) == round(1 / 3, 3)
+    assert reversals(turns, np.array([3, 0, 1])) is None  # one sideways step: nothing to compare
+    assert reversals(("MOVE_FORWARD", "ATTACK"), np.array([1, 2])) is None
+    assert reversals(("ATTACK", "MOVE_RIGHT", "MOVE_LEFT"), np.array([2, 3, 3])) == 0.5
