@@ -105,6 +105,14 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                    "as beyond-idm3-balanced-td, φ = ReLU(LayerNorm(dense)): "
                                    "most of φ's units no longer die (phi_dead_frac 0.8–0.9 "
                                    "in -td and in dqn)"),
+    "beyond-idm3-balanced-td-ln-decay": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                                        "imitation_scale": "td",
+                                                        "phi_norm": "layer",
+                                                        "imitation_decay": 1000},
+                                         "as beyond-idm3-balanced-td-ln, λ falling to 0 over "
+                                         "the first 1,000 of 3,000 updates: does TD, left "
+                                         "alone, keep what imitation taught (defend_center's "
+                                         "imitated policies turned to a left-right jitter)?"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")

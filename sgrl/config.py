@@ -245,6 +245,8 @@ def _check(cfg: Config) -> None:
         (cfg.imitation == "none" or learner_agent(cfg.agent) == "dqn", "imitation",
          f"{cfg.imitation!r} needs the dqn learner (--agent beyond-idm, or dqn)"),
         (cfg.imitation_weight >= 0, "imitation_weight", "must be >= 0"),
+        (cfg.imitation_decay >= 0, "imitation_decay",
+         "must be >= 0 updates (0 keeps the imitation weight constant)"),
         (cfg.idm_frames in (2, 3), "idm_frames", "must be 2 or 3"),
         (cfg.idm_frames == 2 or cfg.n_step >= 2, "idm_frames",
          "3 needs n_step >= 2 (the replay window tells whether s_{t+2} exists)"),

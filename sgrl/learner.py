@@ -149,6 +149,11 @@ class Method:
     greedy action on ŝ towards that label. The expert's actions are never read."""
     imitation_weight: float = 1.0
     """λ of the large-margin loss on the labelled expert states ("idm")."""
+    imitation_decay: int = 0
+    """Beyond DQfD ("idm"): λ falls linearly to 0 over this many updates, λ (1 − u / D)
+    at update u, so that TD alone has the last word, as Kickstarting (Schmitt et al.
+    2018) anneals its teacher; 0 keeps λ constant (DQfD). The inverse model keeps
+    training (docs/method.md: on defend_center the imitated policy turns to jitter)."""
     margin: float = 0.8
     """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
     imitation_scale: str = "fixed"
@@ -418,7 +423,8 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
         q_a = jnp.take_along_axis(q_t, batch.action[:, None], -1)[:, 0]
         scale = imitation_scale(cfg, target - q_a)
         extra = _idm_imitation(params, state, batch, memory, cfg, scale)
-        loss = loss + extra["idm_loss"] + cfg.imitation_weight * scale * extra["margin_loss"]
+        weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
+        loss = loss + extra["idm_loss"] + weight * scale * extra["margin_loss"]
         extra["imitation_scale"] = scale
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
                           target_mean=jnp.mean(target), phi_dead_frac=dead_fraction(phi_t),
@@ -429,6 +435,14 @@ def dead_fraction(phi: jax.Array) -> jax.Array:
     """f32[]: the fraction of φ's units that are 0 on every state of the batch f32[B, H]
     (ReLU units that no state activates receive no gradient: they stay dead)."""
     return jnp.mean(jnp.all(phi <= 0.0, axis=0))
+
+
+def imitation_decay(cfg: LearnerConfig, step: jax.Array) -> jax.Array:
+    """f32[]: λ's factor at update ``step`` (``cfg.imitation_decay``): 1 − step / D,
+    floored at 0; 1 when D = 0."""
+    if cfg.imitation_decay == 0:
+        return jnp.float32(1.0)
+    return jnp.clip(1.0 - step / cfg.imitation_decay, 0.0, 1.0).astype(jnp.float32)
 
 
 def imitation_scale(cfg: LearnerConfig, td_error: jax.Array) -> jax.Array:

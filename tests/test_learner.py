@@ -444,6 +444,21 @@ def test_imitation_scale_weighs_and_sizes_the_margin_loss(memory, imitation_scal
     assert float(m["margin_loss"]) <= float(fixed["margin_loss"]) + 1e-6
 
 
+def test_imitation_decay_takes_the_margin_loss_out_linearly(memory):
+    """λ (1 − u / D) at update u: the whole margin loss at u = 0, half at D / 2, none from
+    D on; the inverse model's loss stays whole."""
+    cfg = dataclasses.replace(IDM, imitation_weight=0.7, imitation_decay=100)
+    state = init(jax.random.key(23), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(23))
+    loss = jax.jit(learner.make_loss(cfg))
+    for step, factor in ((0, 1.0), (50, 0.5), (100, 0.0), (400, 0.0)):
+        _, m = loss(state.params, state.replace(step=jnp.int32(step)), batch, memory)
+        assert m["margin_loss"] > 0 and m["idm_loss"] > 0
+        assert float(m["loss"]) == pytest.approx(
+            float(m["td_loss"] + m["idm_loss"]) + 0.7 * factor * float(m["margin_loss"]),
+            rel=1e-5)
+
+
 def test_dead_fraction_counts_the_units_no_state_activates():
     phi = jnp.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
     assert float(learner.dead_fraction(phi)) == 0.5

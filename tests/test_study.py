@@ -1,6 +1,7 @@
 """The study: its statistics against hand computations, its report from unit files, and
 one real unit end to end (train, copy, skip on the second call)."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -138,6 +139,9 @@ def test_every_arm_resolves_to_its_own_choices():
     assert cfgs["dqn-ln"].phi_norm == "layer" and cfgs["dqn"].phi_norm == "none"
     ln = cfgs["beyond-idm3-balanced-td-ln"]
     assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm", "td", "layer")
+    assert ln.imitation_decay == 0 and cfgs["beyond-idm3-balanced-td-ln-decay"] == \
+        dataclasses.replace(ln, imitation_decay=1000, run_dir=cfgs[
+            "beyond-idm3-balanced-td-ln-decay"].run_dir)
     full = cfgs["beyond-idm3-balanced-ln"]
     assert (full.imitation_scale, full.phi_norm, full.idm_frames) == ("fixed", "layer", 3)
     assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
