@@ -76,6 +76,10 @@ HYPOTHESES = (
      "beyond-idm3-balanced-td", +1),
     ("B13 with φ kept alive, the full-strength margin loss makes dqn faster",
      "beyond-idm3-balanced-ln", "dqn", +1),
+    ("B14 B11's successor, its imitation faded out by update 1,000, is faster than dqn",
+     "beyond-idm3-balanced-td-ln-decay", "dqn", +1),
+    ("B15 ... and faster than B11's successor, whose imitation stays",
+     "beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln", +1),
 )
 
 SUCCESSOR_STAGE = "screen"
