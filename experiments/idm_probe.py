@@ -33,8 +33,7 @@ import optax
 import tyro
 
 from sgrl import networks
-from sgrl.runs import load_trained
-from sgrl.selfteach import load_replay
+from sgrl.runs import load_replay, load_trained
 
 
 class _OnPhi(nn.Module):

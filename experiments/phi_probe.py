@@ -22,9 +22,7 @@ import tyro
 
 from sgrl import datasets
 from sgrl import learner as L
-from sgrl.replay import Replay
-from sgrl.runs import load_trained
-from sgrl.selfteach import load_replay
+from sgrl.runs import load_replay, load_trained, make_replay
 
 
 @dataclasses.dataclass
@@ -44,8 +42,7 @@ def main(args: Args) -> None:
     trained = load_trained(args.run_dir)
     cfg = trained.cfg
     arrays = load_replay(args.run_dir, trained)
-    replay = Replay(cfg.seeds, cfg.replay_capacity, (80, 80, 1), cfg.n_step,
-                    [cfg.seed + i for i in range(cfg.seeds)], cfg.envs_per_seed)
+    replay = make_replay(cfg)
     replay.load_state_dict(arrays, replay.rng_states())
     expert = datasets.load_states(cfg.expert).frames
     x_exp = jnp.asarray(expert[::max(1, len(expert) // 512)][:512])

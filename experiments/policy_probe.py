@@ -23,8 +23,7 @@ import tyro
 
 from sgrl import datasets, envs, evaluation
 from sgrl import learner as L
-from sgrl.runs import load_trained
-from sgrl.selfteach import load_replay
+from sgrl.runs import load_replay, load_trained
 from sgrl.tasks import get_task
 
 OPPOSITES = (("TURN_RIGHT", "TURN_LEFT"), ("MOVE_RIGHT", "MOVE_LEFT"))

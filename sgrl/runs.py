@@ -1,6 +1,7 @@
 """A run directory's parts that outlive the trainer: its learner config, its expert
-memory, and its trained models (`load_trained`), for evaluation, self-teaching and
-trained experts, which read a run without importing the training loop.
+memory, its replay (`make_replay`, `load_replay`) and its trained models
+(`load_trained`), for evaluation, self-teaching, trained experts and the probes, which
+read a run without importing the training loop.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from sgrl import datasets, kernels, seeding, subgoals
 from sgrl import learner as L
 from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, ConfigError, learner_agent
+from sgrl.replay import Replay
 from sgrl.tasks import get_task
 
 
@@ -48,6 +50,31 @@ def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
     return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
                            backend=kernels_backend(cfg),
                            **{name: getattr(cfg, name) for name in LEARNER_FIELDS})
+
+
+def make_replay(cfg: Config, seeds: list[int] | None = None,
+                obs_shape: tuple[int, ...] = (80, 80, 1)) -> Replay:
+    """The replay of ``seeds`` (default: all of the run's), ``cfg.envs_per_seed`` streams
+    each: training fills it, and ``load_replay`` restores a checkpoint's arrays into its
+    shapes. s_{t+2} is gathered where the learner reads it (``idm_frames = 3``)."""
+    seeds = [cfg.seed + i for i in range(cfg.seeds)] if seeds is None else seeds
+    return Replay(len(seeds), cfg.replay_capacity, obs_shape, cfg.n_step, seeds,
+                  cfg.envs_per_seed, with_tp2=cfg.imitation == "idm" and cfg.idm_frames == 3)
+
+
+def load_replay(run_dir: str | os.PathLike, trained: Trained) -> dict[str, np.ndarray]:
+    """The replay arrays (``Replay.state_dict``) of the checkpoint ``trained`` was loaded
+    from."""
+    import orbax.checkpoint as ocp
+
+    abstract = make_replay(trained.cfg).state_dict()
+    ckpt = Checkpointer(run_dir, trained.cfg.keep_checkpoints)
+    try:
+        out = ckpt.manager.restore(trained.step, args=ocp.args.Composite(
+            replay=ocp.args.StandardRestore(abstract)))
+    finally:
+        ckpt.close()
+    return {k: np.asarray(v) for k, v in out["replay"].items()}
 
 
 def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:

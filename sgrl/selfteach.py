@@ -40,7 +40,7 @@ import optax
 from sgrl import envs, losses, subgoals
 from sgrl import learner as L
 from sgrl.networks import DQNHead, FactorizedQ, PolicyHead
-from sgrl.runs import load_trained
+from sgrl.runs import load_replay, load_trained
 
 RESULT_FILE = "selfteach.json"
 STUDENT_TAG = 0x5E1F  # folded into key(seed): the student's init and minibatch keys
@@ -236,26 +236,6 @@ def last_states(replay: dict[str, np.ndarray], num_states: int,
     if m == 0:
         raise ValueError("the checkpoint's replay holds no transitions to self-teach on")
     return np.stack([frames[tuple(np.array(p[:m][::-1]).T)] for p in picked])
-
-
-def load_replay(run_dir: str | Path, trained) -> dict[str, np.ndarray]:
-    """The replay arrays of the checkpoint `trained` was loaded from."""
-    import orbax.checkpoint as ocp
-
-    from sgrl.checkpoint import Checkpointer
-    from sgrl.replay import Replay
-
-    cfg = trained.cfg
-    seeds = [cfg.seed + i for i in range(cfg.seeds)]
-    abstract = Replay(cfg.seeds, cfg.replay_capacity, (80, 80, 1), cfg.n_step,
-                      seeds, cfg.envs_per_seed).state_dict()
-    ckpt = Checkpointer(run_dir, cfg.keep_checkpoints)
-    try:
-        out = ckpt.manager.restore(trained.step, args=ocp.args.Composite(
-            replay=ocp.args.StandardRestore(abstract)))
-    finally:
-        ckpt.close()
-    return {k: np.asarray(v) for k, v in out["replay"].items()}
 
 
 def self_teach(run_dir: str | Path, scfg: SelfTeachConfig = SelfTeachConfig(),

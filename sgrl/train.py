@@ -35,8 +35,14 @@ from sgrl.checkpoint import Checkpointer
 from sgrl.config import Config, resolve
 from sgrl.evaluation import play_episodes
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
-from sgrl.replay import Replay
-from sgrl.runs import RunError, kernels_backend, learner_config, load_memory, make_refresh_seeds
+from sgrl.runs import (
+    RunError,
+    kernels_backend,
+    learner_config,
+    load_memory,
+    make_refresh_seeds,
+    make_replay,
+)
 
 # Fields that may change when the same run directory is started again: extending a
 # finished run by more epochs, or turning the plot off, does not change what was done.
@@ -327,8 +333,7 @@ class Run:
         self.obs_shape = train_envs.obs.shape[1:]
         self.lcfg = learner_config(cfg, int(train_envs.envs[0].action_space.n))
         self.learner = Learner(self.lcfg, self.memory, mesh)
-        self.replay = Replay(len(self.seeds), cfg.replay_capacity, self.obs_shape, cfg.n_step,
-                             self.seeds, k, with_tp2=cfg.imitation == "idm" and cfg.idm_frames == 3)
+        self.replay = make_replay(cfg, self.seeds, self.obs_shape)
         # One root key per seed, split by purpose: learner init, acting, evaluation.
         k_init, act_keys, eval_keys = jnp.stack(
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)

@@ -198,7 +198,7 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
                                                                          expert_file):
     """`--envs-per-seed 2`: two replay streams per seed; a SIGINT and resume changes nothing."""
     from sgrl import selfteach
-    from sgrl.runs import load_trained
+    from sgrl.runs import load_replay, load_trained
 
     args = lambda run: smoke(run, expert_file, "--seeds", "2", "--epochs", "2",  # noqa: E731
                              "--envs-per-seed", "2")
@@ -224,7 +224,7 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
     assert np.isfinite(lines[-1]["td_loss"]) and lines[-1]["guidance_mean"] != 0
     # Self-teaching reads both streams of each seed from the checkpoint.
     trained = load_trained(full)
-    states = selfteach.last_states(selfteach.load_replay(full, trained), 100, streams=2)
+    states = selfteach.last_states(load_replay(full, trained), 100, streams=2)
     # Every stored transition's state: 48 steps per seed, less each stream's newest,
     # held at the checkpoint for its guidance reward.
     assert states.shape[:2] == (2, 46)
