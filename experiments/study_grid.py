@@ -125,5 +125,9 @@ SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 """The configurations beyond the paper one of which the confirmation stage trains on both
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
 one successor is chosen") to the screening units."""
+CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay",)
+"""Configurations designed after the confirmation stage began (docs/method.md, "When the
+decay arm earns its own confirmation"): screened like every arm, and promoted to a
+confirmation on seeds 20–29 only if their smaller t beats the successor's."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

@@ -33,7 +33,14 @@ import numpy as np
 
 from experiments import stats
 from experiments.report import ANCHORS, PAPER_TABLE1, PAPER_TABLE2, digits_of, iqm, mean_se
-from experiments.study_grid import ARMS, STAGES, SUCCESSOR_CANDIDATES, TABLE_ARMS, TASKS
+from experiments.study_grid import (
+    ARMS,
+    CHALLENGERS,
+    STAGES,
+    SUCCESSOR_CANDIDATES,
+    TABLE_ARMS,
+    TASKS,
+)
 from sgrl.logs import read_metrics
 from sgrl.tasks import TASK_NAMES
 
@@ -88,18 +95,28 @@ SUCCESSOR_STAGE = "screen"
 def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
     """The rule, fixed before its data: for each candidate, Welch's t of its screening AUCs
     against ``dqn``'s on each of ``TASKS``; the successor is the candidate whose smaller t
-    is the larger ("chosen" None until every candidate has ≥ 2 seeds on every task)."""
+    is the larger ("chosen" None until every candidate has ≥ 2 seeds on every task). Each
+    of ``CHALLENGERS`` is "promoted" (to a confirmation on seeds 20–29) if its smaller t
+    is larger than the successor's."""
     def aucs(task, arm):
         return [u["auc"] for u in by.get((SUCCESSOR_STAGE, task, arm), [])]
 
-    worst: dict[str, Any] = {}
-    for arm in SUCCESSOR_CANDIDATES:
-        ts = {t: stats.welch_t(aucs(t, arm), aucs(t, "dqn")) for t in TASKS}
-        worst[arm] = dict(welch_t=ts, n={t: len(aucs(t, arm)) for t in TASKS},
-                          worst=min(ts.values()))
+    def judged(arms):
+        out = {}
+        for arm in arms:
+            ts = {t: stats.welch_t(aucs(t, arm), aucs(t, "dqn")) for t in TASKS}
+            out[arm] = dict(welch_t=ts, n={t: len(aucs(t, arm)) for t in TASKS},
+                            worst=min(ts.values()))
+        return out
+
+    worst, challengers = judged(SUCCESSOR_CANDIDATES), judged(CHALLENGERS)
     ready = all(np.isfinite(v["worst"]) for v in worst.values())
     chosen = max(worst, key=lambda a: worst[a]["worst"]) if ready else None
-    return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen}
+    for c in challengers.values():  # None until it, and the successor, can be judged
+        c["promoted"] = (bool(c["worst"] > worst[chosen]["worst"])
+                         if chosen and np.isfinite(c["worst"]) else None)
+    return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen,
+            "challengers": challengers}
 
 
 def stage_of(seed: int) -> str:
@@ -318,13 +335,19 @@ def successor_markdown(s: dict[str, Any]) -> list[str]:
            "candidate's seeds); the successor is the candidate whose smaller t is larger.",
            "", "| candidate | " + " | ".join(f"t, {t}" for t in TASKS) + " | smaller t |",
            "|---|" + "---:|" * (len(TASKS) + 1)]
-    for arm, c in s["candidates"].items():
-        out.append(f"| `{arm}` | " + " | ".join(
+    challengers = s.get("challengers", {})
+    for arm, c in {**s["candidates"], **challengers}.items():
+        name = f"`{arm}` (challenger)" if arm in challengers else f"`{arm}`"
+        out.append(f"| {name} | " + " | ".join(
             f"{_num(c['welch_t'][t], '+.2f')} (n={c['n'][t]})" for t in TASKS)
             + f" | {_num(c['worst'], '+.2f')} |")
     out += ["", f"Successor: `{s['chosen']}`." if s["chosen"] else
             "Successor: not yet (a candidate lacks 2 seeds on a task).", ""]
-    return out
+    verdict = {True: "promoted to a confirmation on seeds 20–29",
+               False: "not promoted (its smaller t is not larger than the successor's)",
+               None: "not yet judged (fewer than 2 seeds on a task)"}
+    out += [f"Challenger `{arm}`: {verdict[c['promoted']]}." for arm, c in challengers.items()]
+    return out + ([""] if challengers else [])
 
 
 def _cell(e: dict | None, task: str) -> str:

@@ -108,6 +108,18 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     assert s["candidates"][td]["worst"] == pytest.approx(t)
     assert s["chosen"] == ln
     assert f"Successor: `{ln}`." in study_report.markdown(study_report.build(tmp_path))
+    # A challenger is promoted only if its worse task beats the successor's worse task.
+    (ch,) = study_report.CHALLENGERS
+    assert s["challengers"][ch]["promoted"] is None  # no units: not judged
+    for worse, promoted in (([1.0, 2.0, 4.0], False), ([3.0, 4.0, 5.0], True)):
+        for task, values in zip(study.TASKS, ([9.0, 10.0, 12.0], worse), strict=True):
+            shutil.rmtree(tmp_path / task / ch, ignore_errors=True)
+            for seed, v in enumerate(values):
+                _write_unit(tmp_path, task, ch, seed, [v] * 4)
+        report = study_report.build(tmp_path)
+        assert report["successor"]["challengers"][ch]["promoted"] is promoted
+        assert report["successor"]["chosen"] == ln  # a challenger never becomes the successor
+        assert (f"Challenger `{ch}`: promoted" in study_report.markdown(report)) is promoted
     # The chosen successor, and only it, joins the paper's agents in Table 1.
     for arm in (td, ln):
         _write_unit(tmp_path, study.TASKS[0], arm, 10, [0.0] * 4, best=7.0)
