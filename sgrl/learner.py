@@ -153,7 +153,8 @@ class Method:
     """Beyond DQfD ("idm"): λ falls linearly to 0 over this many updates, λ (1 − u / D)
     at update u, so that TD alone has the last word, as Kickstarting (Schmitt et al.
     2018) anneals its teacher; 0 keeps λ constant (DQfD). The inverse model keeps
-    training (docs/method.md: on defend_center the imitated policy turns to jitter)."""
+    training. Tried as the cure of defend_center's left-right jitter, it was not one
+    (docs/method.md, "What the decay arm showed")."""
     margin: float = 0.8
     """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
     imitation_scale: str = "fixed"
