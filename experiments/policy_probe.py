@@ -57,12 +57,10 @@ def frequencies(actions: np.ndarray, num_actions: int) -> list[float]:
     return (np.bincount(actions, minlength=num_actions) / len(actions)).round(3).tolist()
 
 
-def play(trained, params, episodes: int) -> dict:
-    """Seed 0's test episodes with ``params`` (memory-free: a dqn-learner run)."""
+def play(ev: evaluation.Evaluator, trained, params, episodes: int) -> dict:
+    """Seed 0's test episodes with ``params`` on ``ev`` (memory-free: a dqn-learner run)."""
     seed, cfg = trained.cfg.seed, trained.cfg
     one = jax.tree.map(lambda x: x[:1], params)
-    ev = evaluation.Evaluator(trained.lcfg, envs.factory(cfg.task, cfg.profile, cfg.timeout),
-                              [seed])
     taken: list[int] = []
 
     def act(obs, step):
@@ -71,11 +69,8 @@ def play(trained, params, episodes: int) -> dict:
         taken.append(int(a[0]))
         return a
 
-    try:
-        returns = evaluation.play_episodes(ev.envs, [evaluation.episode_seeds(seed, episodes)],
-                                           act)[0]
-    finally:
-        ev.close()
+    returns = evaluation.play_episodes(ev.envs, [evaluation.episode_seeds(seed, episodes)],
+                                       act)[0]
     buttons = get_task(cfg.task, cfg.profile).buttons
     return {"return_mean": round(float(np.mean(returns)), 2),
             "return_std": round(float(np.std(returns)), 2),
@@ -99,8 +94,14 @@ def main(args: Args) -> None:
                          f"beyond-idm); this one is {lcfg.agent!r}")
     print(f"best model: epoch {int(trained.best_epoch[0])}, evaluated at "
           f"{float(trained.best_return[0]):.2f}; latest: step {trained.step}")
-    for which, params in (("best", trained.best_params), ("latest", trained.params)):
-        print(which, play(trained, params, args.episodes))
+    cfg = trained.cfg  # one engine for both models: the same episodes, started once
+    ev = evaluation.Evaluator(lcfg, envs.factory(cfg.task, cfg.profile, cfg.timeout),
+                              [cfg.seed])
+    try:
+        for which, params in (("best", trained.best_params), ("latest", trained.params)):
+            print(which, play(ev, trained, params, args.episodes))
+    finally:
+        ev.close()
     taken = datasets.load_actions(trained.cfg.expert)
     buttons = get_task(trained.cfg.task, trained.cfg.profile).buttons
     print(f"expert dataset: turn_reversals {reversals(buttons, taken)}, "
