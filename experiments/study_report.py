@@ -252,7 +252,31 @@ def build(results: Path) -> dict[str, Any]:
                                  verdict=verdict, auc=per_task))
     chosen = successor(by)
     return {"units": units, "table": table, "verdicts": verdicts, "successor": chosen,
-            "tables": paper_tables(by, chosen["chosen"])}
+            "coverage": coverage(by), "tables": paper_tables(by, chosen["chosen"])}
+
+
+def coverage(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
+    """How much of the grid has run: for every arm of `ARMS` (and any other arm with
+    units), the number of finished seeds per task and stage (0 where none). The tasks
+    are the study's two and any other that has units, in `TASK_NAMES`' order."""
+    tasks = [t for t in TASK_NAMES if t in TASKS or any(k[1] == t for k in by)]
+    arms = list(ARMS) + sorted({k[2] for k in by} - set(ARMS))
+    return {"tasks": tasks, "n": {arm: {task: {stage: len(by.get((stage, task, arm), []))
+                                               for stage in STAGES} for task in tasks}
+                                  for arm in arms}}
+
+
+def coverage_markdown(c: dict[str, Any]) -> list[str]:
+    cols = [(t, s) for t in c["tasks"] for s in STAGES]
+    out = ["## What the grid holds", "",
+           "Finished seeds per arm, task and stage (screening: 3 seeds of every arm on both "
+           "tasks; confirmation: 10 of the arms that matter; — : none yet).", "",
+           "| arm | " + " | ".join(f"{t} `{s}`" for t, s in cols) + " |",
+           "|---|" + "---:|" * len(cols)]
+    for arm, per in c["n"].items():
+        out.append(f"| `{arm}` | " + " | ".join(str(per[t][s]) if per[t][s] else "—"
+                                               for t, s in cols) + " |")
+    return out + [""]
 
 
 def _num(x: float, fmt: str) -> str:
@@ -280,7 +304,8 @@ def markdown(report: dict[str, Any]) -> str:
            "and p, the permutation p (exact where every relabelling can be enumerated), "
            "and the 95% percentile bootstrap (seeds resampled), which alone decides "
            "nothing. n is the number of seeds in each cell.", "",
-           "Rebuilt from the committed files by `make study-report`.", ""]
+           "Rebuilt from the committed files by `make study-report`.", "",
+           *coverage_markdown(report["coverage"])]
     for stage in STAGES:
         rows = [r for r in table if r["stage"] == stage]
         if not rows:
