@@ -10,7 +10,8 @@ Every comparison reports three views of the difference of means, mean(a) − mea
 
 With 3 seeds against 3, the exact permutation test can never go below p = 0.1 and the
 bootstrap underestimates the spread; nothing is called significant on the bootstrap
-alone. ``difference`` returns all three, with n.
+alone. ``difference`` returns all three, with n, and ``detectable``'s yardstick: the
+difference this n and spread would detect with 80% power.
 """
 
 from __future__ import annotations
@@ -49,6 +50,22 @@ def welch_t(a, b) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).statistic)
 
 
+def detectable(a, b, power: float = 0.8, alpha: float = 0.05) -> float:
+    """The smallest |mean(a) − mean(b)| that a two-sided Welch test at ``alpha`` rejects
+    with probability ``power``, were the groups' true spreads their sample spreads and
+    their sizes these: (t_{1−α/2} + t_{power}) · √(s_a²/n_a + s_b²/n_b), at the
+    Welch–Satterthwaite degrees of freedom. A yardstick for "no difference was found":
+    differences much smaller than it this n could not have shown. NaN with < 2 per group."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return 0.0
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return float((stats.t.ppf(1 - alpha / 2, df) + stats.t.ppf(power, df)) * math.sqrt(va + vb))
+
+
 def permutation_p(a, b, reps: int = 100_000, seed: int = 0) -> tuple[float, str]:
     """Two-sided permutation p-value of mean(a) − mean(b), and "exact" or "monte carlo"."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -81,7 +98,7 @@ def difference(a, b, seed: int = 0) -> dict:
     p_perm, kind = permutation_p(a, b, seed=seed)
     return {"n_a": len(a), "n_b": len(b), "mean_a": float(a.mean()), "mean_b": float(b.mean()),
             "diff": float(a.mean() - b.mean()), "welch_ci95": [lo, hi], "welch_p": p_welch,
-            "welch_t": welch_t(a, b),
+            "welch_t": welch_t(a, b), "detectable80": detectable(a, b),
             "perm_p": p_perm, "perm": kind,
             "bootstrap_ci95": list(bootstrap_interval(a, b, seed=seed))}
 

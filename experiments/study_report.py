@@ -406,12 +406,16 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
            *body(t["table2"]),
            *(paper(f"ours, {float(k):.0%} of memory", v) for k, v in PAPER_TABLE2.items()), "",
            "### Learning speed: AUC − `dqn` [Welch 95%], Welch p, permutation p (n arm/dqn)", "",
+           "The last figure, `d80`, is the difference that a Welch test of this n and these "
+           "seeds' spreads would detect with 80% power (`experiments.stats.detectable`): "
+           "where no difference is found, differences well below it are not ruled out.", "",
            *head]
     for arm, per in t["speed_vs_dqn"].items():
         out.append(f"| `{arm}` | " + " | ".join(
             f"{d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
             f"{_num(d['welch_ci95'][1], '+.1f')}], {_num(d['welch_p'], '.3f')}, "
-            f"{_num(d['perm_p'], '.3f')} ({d['n_a']}/{d['n_b']})" if (d := per.get(task))
+            f"{_num(d['perm_p'], '.3f')} ({d['n_a']}/{d['n_b']}; d80 "
+            f"{_num(d['detectable80'], '.1f')})" if (d := per.get(task))
             else "—" for task in tasks) + " |")
     return out + [""]
 

@@ -28,6 +28,23 @@ def test_welch_interval_matches_the_welch_satterthwaite_formula():
     assert p == pytest.approx(2 * sps.t.sf(abs(d) / math.sqrt(va + vb), df))
 
 
+def test_detectable_difference_is_found_with_the_stated_power():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0.0, 1.0, 10), rng.normal(0.0, 2.0, 8)
+    mdd = stats.detectable(a, b)
+    from scipy import stats as sps
+
+    va, vb = a.var(ddof=1) / 10, b.var(ddof=1) / 8
+    df = (va + vb) ** 2 / (va**2 / 9 + vb**2 / 7)
+    assert mdd == pytest.approx((sps.t.ppf(0.975, df) + sps.t.ppf(0.8, df)) * math.sqrt(va + vb))
+    # Groups drawn with those spreads and that difference: Welch rejects about 80% of them.
+    sa, sb = a.std(ddof=1), b.std(ddof=1)
+    x, y = rng.normal(mdd, sa, (4000, 10)), rng.normal(0.0, sb, (4000, 8))
+    rejected = np.mean(sps.ttest_ind(x, y, axis=1, equal_var=False).pvalue < 0.05)
+    assert rejected == pytest.approx(0.8, abs=0.03)
+    assert math.isnan(stats.detectable([1.0], b)) and stats.difference(a, b)["detectable80"] == mdd
+
+
 def test_exact_permutation_of_three_against_three_cannot_go_below_a_tenth():
     p, kind = stats.permutation_p([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
     assert kind == "exact" and p == pytest.approx(0.1)  # 2 of the C(6,3) = 20 labellings
@@ -88,6 +105,8 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     assert "ours" not in tables["table1"]  # no unit of ours has a best-model evaluation
     assert tables["speed_vs_dqn"]["ours-l2"]["basic"]["n_a"] == 10
     assert "health" not in tables["speed_vs_dqn"]["ours-l2"]  # no ours-l2 unit there
+    d80 = tables["speed_vs_dqn"]["ours-l2"]["basic"]["detectable80"]
+    assert 0 < d80 < 5 and f"(10/10; d80 {d80:.1f})" in text
     assert "| dqn | 14.50 ± 0.96 (n=10) |" in text and "| paper: dqn | 82.5 |" in text
     # What the grid holds: every arm of the grid, run or not, per task and stage.
     cov = report["coverage"]
