@@ -54,8 +54,9 @@ def detectable(a, b, power: float = 0.8, alpha: float = 0.05) -> float:
     """The smallest |mean(a) − mean(b)| that a two-sided Welch test at ``alpha`` rejects
     with probability ``power``, were the groups' true spreads their sample spreads and
     their sizes these: (t_{1−α/2} + t_{power}) · √(s_a²/n_a + s_b²/n_b), at the
-    Welch–Satterthwaite degrees of freedom. A yardstick for "no difference was found":
-    differences much smaller than it this n could not have shown. NaN with < 2 per group."""
+    Welch–Satterthwaite degrees of freedom. A yardstick for "no difference was found": a
+    true difference well below it this n would likely have missed (which differences the
+    data rule out, the Welch interval says). NaN with < 2 per group."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) < 2 or len(b) < 2:
         return math.nan

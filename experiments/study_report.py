@@ -408,7 +408,8 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
            "### Learning speed: AUC − `dqn` [Welch 95%], Welch p, permutation p (n arm/dqn)", "",
            "The last figure, `d80`, is the difference that a Welch test of this n and these "
            "seeds' spreads would detect with 80% power (`experiments.stats.detectable`): "
-           "where no difference is found, differences well below it are not ruled out.", "",
+           "where no difference is found, a true one well below it could have gone unseen; "
+           "the interval says which differences the data rule out.", "",
            *head]
     for arm, per in t["speed_vs_dqn"].items():
         out.append(f"| `{arm}` | " + " | ".join(
