@@ -379,6 +379,8 @@ def _cell(e: dict | None, task: str) -> str:
     if e is None:
         return "—"
     d = digits_of(task)
+    if e["n"] < 2:  # one seed: no standard error to give
+        return f"{e['mean']:.{d}f} (n=1)"
     return f"{e['mean']:.{d}f} ± {e['stderr']:.{d}f} (n={e['n']})"
 
 
