@@ -283,13 +283,19 @@ def _num(x: float, fmt: str) -> str:
     return "—" if x is None or not np.isfinite(x) else format(x, fmt)
 
 
+def _p(p: float) -> str:
+    """A p-value: 3 decimals, or 2 significant digits below 0.001 (a Monte Carlo
+    permutation p can reach 1/(reps + 1), which "0.000" would hide)."""
+    return _num(p, ".3f" if p is None or not np.isfinite(p) or p >= 0.001 else ".1e")
+
+
 def _fmt_diff(d: dict) -> str:
     lo, hi = d["welch_ci95"]
     b_lo, b_hi = d["bootstrap_ci95"]
     if not np.isfinite(lo):  # fewer than 2 seeds in a group: a difference, no test
         return f"{d['diff']:+.1f} (n < 2: no test) | — | — | —"
-    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {_num(d['welch_p'], '.3f')} | "
-            f"{_num(d['perm_p'], '.3f')} | [{b_lo:+.1f}, {b_hi:+.1f}]")
+    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {_p(d['welch_p'])} | "
+            f"{_p(d['perm_p'])} | [{b_lo:+.1f}, {b_hi:+.1f}]")
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -342,8 +348,8 @@ def markdown(report: dict[str, Any]) -> str:
             for v in vs:
                 per = "; ".join(
                     f"{t} {d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
-                    f"{_num(d['welch_ci95'][1], '+.1f')}], {_num(d['welch_p'], '.3f')}, "
-                    f"{_num(d['perm_p'], '.3f')} (n {d['n_a']}/{d['n_b']})"
+                    f"{_num(d['welch_ci95'][1], '+.1f')}], {_p(d['welch_p'])}, "
+                    f"{_p(d['perm_p'])} (n {d['n_a']}/{d['n_b']})"
                     for t, d in v["auc"].items())
                 out.append(f"| {v['hypothesis']} | `{v['arm']}` − `{v['against']}` | "
                            f"**{v['verdict']}** | {per} |")
@@ -416,8 +422,8 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
     for arm, per in t["speed_vs_dqn"].items():
         out.append(f"| `{arm}` | " + " | ".join(
             f"{d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
-            f"{_num(d['welch_ci95'][1], '+.1f')}], {_num(d['welch_p'], '.3f')}, "
-            f"{_num(d['perm_p'], '.3f')} ({d['n_a']}/{d['n_b']}; d80 "
+            f"{_num(d['welch_ci95'][1], '+.1f')}], {_p(d['welch_p'])}, "
+            f"{_p(d['perm_p'])} ({d['n_a']}/{d['n_b']}; d80 "
             f"{_num(d['detectable80'], '.1f')})" if (d := per.get(task))
             else "—" for task in tasks) + " |")
     return out + [""]

@@ -102,7 +102,8 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     best = tables["table1"]["dqn"]
     assert best["basic"]["n"] == 10 and best["basic"]["mean"] == pytest.approx(14.5)
     assert best["health"]["n"] == 1 and best["health"]["stderr"] == 0.0
-    assert "| 500 (n=1) |" in (tmp_path / "out" / "study.md").read_text()  # no ± for one seed
+    assert "| 500 (n=1) |" in text  # no ± for one seed
+    assert [study_report._p(x) for x in (0.0123, 9.9999e-05, math.nan)] == ["0.012", "1.0e-04", "—"]
     assert "ours" not in tables["table1"]  # no unit of ours has a best-model evaluation
     assert tables["speed_vs_dqn"]["ours-l2"]["basic"]["n_a"] == 10
     assert "health" not in tables["speed_vs_dqn"]["ours-l2"]  # no ours-l2 unit there
