@@ -42,7 +42,7 @@ from experiments.study_grid import (
     TASKS,
 )
 from sgrl.logs import read_metrics
-from sgrl.tasks import TASK_NAMES
+from sgrl.tasks import TASK_NAMES, get_task
 
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
@@ -138,6 +138,12 @@ def _evaluations(unit: Path) -> dict[str, Any]:
     return out
 
 
+def _late_actions(late: list[dict]) -> list[float] | None:
+    """The fraction of training steps on each action, averaged over the second half."""
+    fracs = [m["train_action_frac"] for m in late if m.get("train_action_frac")]
+    return np.mean(fracs, axis=0).tolist() if fracs else None
+
+
 def load_units(results: Path) -> list[dict[str, Any]]:
     """Every finished unit: its task, arm, seed, stage, curve, last-epoch diagnostics and
     test-time evaluations (where it has them)."""
@@ -157,6 +163,7 @@ def load_units(results: Path) -> list[dict[str, Any]]:
                           curve=curve.tolist(), auc=float(curve.mean()),
                           final=float(curve[-5:].mean()), diagnostics=diag,
                           actions=lines[-1].get("train_action_frac"),
+                          actions_late=_late_actions(late),
                           epoch_time=float(np.sum([m["epoch_time"] for m in lines])),
                           **_evaluations(info_path.parent)))
     return units
@@ -252,7 +259,43 @@ def build(results: Path) -> dict[str, Any]:
                                  verdict=verdict, auc=per_task))
     chosen = successor(by)
     return {"units": units, "table": table, "verdicts": verdicts, "successor": chosen,
-            "coverage": coverage(by), "tables": paper_tables(by, chosen["chosen"])}
+            "coverage": coverage(by), "tables": paper_tables(by, chosen["chosen"]),
+            "behaviour": behaviour(by, chosen["chosen"])}
+
+
+BEHAVIOUR_STAGE = "confirm"
+PARTS = 3
+"""The learning curve is cut into this many equal parts of its epochs."""
+
+
+def action_names(task: str) -> list[str]:
+    """The paper profile's action names of `task`: 0 presses nothing (`sgrl.tasks.Task`)."""
+    return ["NOOP", *get_task(task).buttons]
+
+
+def behaviour(by: dict[tuple[str, str, str], list[dict]], arm: str | None) -> dict[str, Any]:
+    """Exploratory (read after the data was seen; no verdict): where `arm` and `dqn` differ
+    on `BEHAVIOUR_STAGE`, per task where both have ≥ 2 seeds. `parts`: the mean evaluation
+    return over each of `PARTS` equal parts of the epochs; `actions`: the fraction of
+    training steps on each action over the second half. Each an arm − `dqn` difference
+    (``stats.difference``), many per task: a p below 0.05 among them is no finding."""
+    out: dict[str, Any] = {"stage": BEHAVIOUR_STAGE, "arm": arm, "tasks": {}}
+    for task in TASK_NAMES:
+        a, b = (by.get((BEHAVIOUR_STAGE, task, x), []) for x in (arm, "dqn"))
+        if arm is None or len(a) < 2 or len(b) < 2:
+            continue
+        E = min(len(u["curve"]) for u in a + b)
+        edges = np.linspace(0, E, PARTS + 1).round().astype(int)
+        parts = [{"epochs": [int(lo), int(hi) - 1], **stats.difference(
+                     *([np.mean(u["curve"][lo:hi]) for u in us] for us in (a, b)))}
+                 for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+        acts = {}
+        if all(u.get("actions_late") for u in a + b):
+            for i, name in enumerate(action_names(task)):
+                acts[name] = stats.difference(*([u["actions_late"][i] for u in us]
+                                                for us in (a, b)))
+        out["tasks"][task] = {"parts": parts, "actions": acts}
+    return out
 
 
 def coverage(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
@@ -357,7 +400,31 @@ def markdown(report: dict[str, Any]) -> str:
                     "stage's 10 seeds answer its second half; its first needs a longer "
                     "schedule.", ""]
     return "\n".join(out + successor_markdown(report["successor"])
-                     + tables_markdown(report["tables"])) + "\n"
+                     + tables_markdown(report["tables"])
+                     + behaviour_markdown(report["behaviour"])) + "\n"
+
+
+def behaviour_markdown(b: dict[str, Any]) -> list[str]:
+    if not b["tasks"]:
+        return []
+    out = [f"## Exploratory: where `{b['arm']}` and `dqn` differ (stage `{b['stage']}`)", "",
+           "Cuts chosen after the curves were seen, so no verdict: many differences per "
+           "task, each arm − `dqn` with Welch's 95% interval, Welch p and permutation p "
+           "(n arm/dqn). The mean evaluation return over each part of the epochs, and the "
+           "fraction of training steps (ε-greedy) on each action over the second half.", ""]
+    for task, t in b["tasks"].items():
+        out += [f"### {task}", "", "| measure | arm | dqn | arm − dqn [Welch 95%] | Welch p "
+                "| perm. p | n |", "|---|---:|---:|---|---:|---:|---:|"]
+        rows = [(f"return, epochs {p['epochs'][0]}–{p['epochs'][1]}", p, ".2f")
+                for p in t["parts"]]
+        rows += [(f"training steps on {name}", d, ".3f") for name, d in t["actions"].items()]
+        for label, d, f in rows:
+            lo, hi = d["welch_ci95"]
+            out.append(f"| {label} | {d['mean_a']:{f}} | {d['mean_b']:{f}} | "
+                       f"{d['diff']:+{f}} [{_num(lo, '+' + f)}, {_num(hi, '+' + f)}] | "
+                       f"{_p(d['welch_p'])} | {_p(d['perm_p'])} | {d['n_a']}/{d['n_b']} |")
+        out.append("")
+    return out
 
 
 def successor_markdown(s: dict[str, Any]) -> list[str]:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import stats, study, study_report
+from sgrl.tasks import get_task
 
 
 def test_welch_interval_matches_the_welch_satterthwaite_formula():
@@ -63,7 +64,9 @@ def test_monte_carlo_permutation_and_bootstrap_on_ten_seeds():
     assert same["perm_p"] == pytest.approx(1.0) and not stats.significant(same)
 
 
-def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None) -> None:
+def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None,
+                actions=None) -> None:
+    """A finished unit's files; `actions(epoch)` gives that epoch's train_action_frac."""
     d = root / task / arm / f"seed{seed}"
     d.mkdir(parents=True)
     (d / "config.json").write_text("{}")
@@ -71,7 +74,8 @@ def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None) ->
         for e, r in enumerate(curve):
             f.write(json.dumps({"task": task, "agent": arm, "seed": seed, "epoch": e,
                                 "eval_return_mean": float(r), "epoch_time": 1.0,
-                                "g_spread": 0.5, "refresh_pairs_changed": None}) + "\n")
+                                "g_spread": 0.5, "refresh_pairs_changed": None,
+                                "train_action_frac": actions(e) if actions else None}) + "\n")
     (d / "unit.json").write_text(json.dumps({"task": task, "arm": arm, "seed": seed,
                                              "commit": "abc1234"}))
     if best is not None:  # the best model's test episodes (Table 1), as evaluate_one writes
@@ -158,6 +162,38 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     for seed in (1, 2):
         shutil.rmtree(tmp_path / study.TASKS[0] / ln / f"seed{seed}")
     assert study_report.build(tmp_path)["successor"]["chosen"] is None
+
+
+def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(tmp_path):
+    td, ln = study_report.SUCCESSOR_CANDIDATES
+    for arm, v in (("dqn", 0.0), (td, 1.0), (ln, 2.0)):  # screening: ln is chosen
+        for task in study.TASKS:
+            for seed, jitter in enumerate((0.0, 1.0, 3.0)):
+                _write_unit(tmp_path, task, arm, seed, [v + jitter] * 4)
+    task = study.TASKS[0]
+    for seed in (10, 11, 12):  # confirmation: ln leads in the first part only, and shoots
+        _write_unit(tmp_path, task, ln, seed, [5.0 + seed] * 3 + [seed] * 3,
+                    actions=lambda e, s=seed: [0.1 - s / 200, 0.6 + (s - 11) / 100, 0.2 + s / 100,
+                                               0.1 - s / 200] if e >= 3 else [0.25] * 4)
+        _write_unit(tmp_path, task, "dqn", seed, [seed] * 6,
+                    actions=lambda e, s=seed: [0.3 + s / 200, 0.1 + s / 100, 0.3 - s / 100,
+                                               0.3 - s / 200])
+    report = study_report.build(tmp_path)
+    b = report["behaviour"]
+    assert b["arm"] == ln and list(b["tasks"]) == [task]  # a task needs both arms, n >= 2
+    parts = b["tasks"][task]["parts"]
+    assert [p["epochs"] for p in parts] == [[0, 1], [2, 3], [4, 5]]
+    assert [p["diff"] for p in parts] == pytest.approx([5.0, 2.5, 0.0])
+    assert parts[0]["n_a"] == parts[0]["n_b"] == 3
+    acts = b["tasks"][task]["actions"]
+    assert list(acts) == ["NOOP", *get_task(task).buttons]
+    # the second half is epochs 3-5: ln's fractions there, dqn's mean over seeds 10-12
+    assert acts["ATTACK"]["mean_a"] == pytest.approx(0.6)
+    assert acts["ATTACK"]["mean_b"] == pytest.approx(0.21)
+    text = study_report.markdown(report)
+    assert f"## Exploratory: where `{ln}` and `dqn` differ" in text
+    assert "| return, epochs 0–1 | 16.00 | 11.00 | +5.00 [" in text
+    assert "| training steps on ATTACK | 0.600 | 0.210 | +0.390 [" in text
 
 
 def test_bad_study_arguments_exit_2_with_the_fix():
