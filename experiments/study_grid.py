@@ -113,6 +113,15 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                          "the first 1,000 of 3,000 updates: does TD, left "
                                          "alone, keep what imitation taught (defend_center's "
                                          "imitated policies turned to a left-right jitter)?"),
+    "beyond-idm3-balanced-td-ln-gated": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                                        "imitation_scale": "td",
+                                                        "phi_norm": "layer",
+                                                        "imitation_gate": 0.5},
+                                         "as beyond-idm3-balanced-td-ln, an expert state "
+                                         "imitated only where the agent's view does not speak "
+                                         "for another action (none at ½ or more under a "
+                                         "cloning head on φ): defend_center's expert turns "
+                                         "towards monsters off the screen"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")
@@ -125,9 +134,10 @@ SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 """The configurations beyond the paper one of which the confirmation stage trains on both
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
 one successor is chosen") to the screening units."""
-CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay",)
+CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated")
 """Configurations designed after the confirmation stage began (docs/method.md, "When the
-decay arm earns its own confirmation"): screened like every arm, and promoted to a
-confirmation on seeds 20–29 only if their smaller t beats the successor's."""
+decay arm earns its own confirmation" and "The gated arm, and when it earns its
+confirmation"): screened like every arm, and promoted to a confirmation on seeds 20–29
+only if their smaller t beats the successor's."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

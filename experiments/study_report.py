@@ -47,7 +47,8 @@ from sgrl.tasks import TASK_NAMES, get_task
 DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
                "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm", "idm_acc",
-               "margin_loss", "imitation_scale", "phi_dead_frac")
+               "margin_loss", "imitation_scale", "imitation_kept",
+               "phi_dead_frac")
 # (hypothesis, the arm whose change tests it, against which arm, the direction that
 # supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
 HYPOTHESES = (
@@ -87,6 +88,10 @@ HYPOTHESES = (
      "beyond-idm3-balanced-td-ln-decay", "dqn", +1),
     ("B15 ... and faster than B11's successor, whose imitation stays",
      "beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln", +1),
+    ("B16 B11's successor, imitating an expert state only where its own view does not "
+     "speak for another action, is faster than dqn", "beyond-idm3-balanced-td-ln-gated", "dqn", +1),
+    ("B17 ... and faster than B11's successor, which imitates every expert state",
+     "beyond-idm3-balanced-td-ln-gated", "beyond-idm3-balanced-td-ln", +1),
 )
 
 SUCCESSOR_STAGE = "screen"

@@ -251,6 +251,8 @@ def _check(cfg: Config) -> None:
         (cfg.idm_frames == 2 or cfg.n_step >= 2, "idm_frames",
          "3 needs n_step >= 2 (the replay window tells whether s_{t+2} exists)"),
         (cfg.margin >= 0, "margin", "must be >= 0"),
+        (0 <= cfg.imitation_gate < 1, "imitation_gate",
+         "must lie in [0, 1) (0: every labelled expert state is imitated)"),
         (cfg.imitation_scale in IMITATION_SCALES, "imitation_scale",
          f"must be one of {IMITATION_SCALES}"),
         (cfg.phi_norm in PHI_NORMS, "phi_norm", f"must be one of {PHI_NORMS}"),

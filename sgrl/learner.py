@@ -49,7 +49,7 @@ IMITATION_SCALES = ("fixed", "td")
 PHI_NORMS = ("none", "layer")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
-           "imitation_scale", "phi_dead_frac")
+           "imitation_scale", "imitation_kept", "phi_dead_frac")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
 
 sg = jax.lax.stop_gradient
@@ -177,6 +177,18 @@ class Method:
     the batch weighs the same, however often the agent took it. Otherwise the replay fills
     with the greedy action, which becomes the model's prior on the expert's ambiguous
     pairs, which pull Q further toward it (docs/method.md)."""
+    imitation_gate: float = 0.0
+    """Beyond DQfD ("idm"): leave an expert state out of the margin loss where the
+    agent's own view of it speaks for another action: a behaviour-cloning head μ on φ
+    (held constant: it trains itself only, by cross-entropy on the same labels) gives some
+    action other than the label a probability ≥ this. 0: off (every labelled state is
+    imitated). At ½, where similar views carry different labels, μ learns their odds and
+    only the labels of the likelier side stay (a consistent answer, not a coin), and a
+    μ that knows only the labels' overall frequencies (at most 0.40 for any action of
+    basic's and defend_center's experts) keeps every state; μ starts uniform. The gate
+    must exceed 1/A. On defend_center the expert turns towards a monster off the screen on
+    41% of its turns (`python -m experiments.expert_view`): labels the frame cannot
+    predict (docs/method.md)."""
 
 
 SEED_VMAPS = ("map", "loop", "batched")
@@ -320,6 +332,9 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
         frame = jnp.zeros((1, *obs_shape), jnp.uint8)
         first = jnp.zeros((1, *obs_shape[:-1], obs_shape[-1] * (cfg.idm_frames - 1)), jnp.uint8)
         params["idm"] = _idm(cfg).init(k_ext, first, frame)
+        if cfg.imitation_gate > 0:  # μ starts uniform (zeros): it keeps every state at first
+            shapes = jax.eval_shape(PolicyHead(cfg.num_actions).init, k_ext, phi)
+            params["gate"] = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -425,7 +440,8 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
         scale = imitation_scale(cfg, target - q_a)
         extra = _idm_imitation(params, state, batch, memory, cfg, scale)
         weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
-        loss = loss + extra["idm_loss"] + weight * scale * extra["margin_loss"]
+        loss = (loss + extra["idm_loss"] + extra.get("bc_loss", 0.0)
+                + weight * scale * extra["margin_loss"])
         extra["imitation_scale"] = scale
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
                           target_mean=jnp.mean(target), phi_dead_frac=dead_fraction(phi_t),
@@ -516,9 +532,24 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
                            memory.frames[pairs[:, 1] + 1] if three else None)
     label = jnp.argmax(idm.apply(sg(params["idm"]), e, e_last), -1).astype(jnp.int32)
     enc_params = params["encoder"] if cfg.margin_encoder else sg(params["encoder"])
-    q_e = head.apply(params["q"], enc.apply(enc_params, s_e))
+    phi_e = enc.apply(enc_params, s_e)
+    q_e = head.apply(params["q"], phi_e)
     margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, scale * cfg.margin)
-    return dict(idm_loss=idm_loss, margin_loss=jnp.mean(margin), idm_acc=idm_acc)
+    out = dict(idm_loss=idm_loss, idm_acc=idm_acc)
+    if cfg.imitation_gate > 0:
+        logits_e = PolicyHead(cfg.num_actions).apply(params["gate"], sg(phi_e))
+        out["bc_loss"] = jnp.mean(jax.vmap(losses.bc_loss)(logits_e, label))
+        keep = imitation_kept(sg(jax.nn.softmax(logits_e)), label, cfg.imitation_gate)
+        margin = margin * keep
+        out["imitation_kept"] = jnp.mean(keep)
+    return dict(out, margin_loss=jnp.mean(margin))
+
+
+def imitation_kept(probs: jax.Array, label: jax.Array, gate: float) -> jax.Array:
+    """f32[B]: 1 where no action but the label has probability ≥ ``gate`` under μ
+    (``probs`` f32[B, A]), else 0 (``Method.imitation_gate``)."""
+    others = jnp.where(jax.nn.one_hot(label, probs.shape[-1], dtype=bool), 0.0, probs)
+    return (jnp.max(others, -1) < gate).astype(jnp.float32)
 
 
 def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
@@ -543,6 +574,9 @@ def make_loss(cfg: LearnerConfig):
     if cfg.imitation not in IMITATIONS or (cfg.imitation != "none" and cfg.agent != "dqn"):
         raise ValueError(f"imitation must be one of {IMITATIONS}, and 'idm' needs the dqn "
                          f"learner; got {cfg.imitation!r} with {cfg.agent!r}")
+    if 0 < cfg.imitation_gate <= 1 / cfg.num_actions:
+        raise ValueError(f"imitation_gate must exceed 1/num_actions = {1 / cfg.num_actions:.3g}"
+                         f" (a uniform μ would leave every state out); got {cfg.imitation_gate}")
     return partial(_LOSSES[cfg.agent], cfg=cfg)
 
 

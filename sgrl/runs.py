@@ -46,7 +46,15 @@ def kernels_backend(cfg: Config) -> L.Backend:
 
 
 def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
-    """The learner's config of a run, on the backend ``kernels_backend(cfg)``."""
+    """The learner's config of a run, on the backend ``kernels_backend(cfg)``.
+
+    Raises:
+      ConfigError: ``--imitation-gate`` at or below 1/`num_actions` (this task's).
+    """
+    if 0 < cfg.imitation_gate <= 1 / num_actions:
+        raise ConfigError(f"--imitation-gate {cfg.imitation_gate} must exceed 1/{num_actions}, "
+                          f"one over {cfg.task}'s action count (a uniform cloning head would "
+                          "leave every expert state out); pass a larger gate, or 0 for none")
     return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
                            backend=kernels_backend(cfg),
                            **{name: getattr(cfg, name) for name in LEARNER_FIELDS})

@@ -459,6 +459,51 @@ def test_imitation_decay_takes_the_margin_loss_out_linearly(memory):
             rel=1e-5)
 
 
+def test_imitation_kept_leaves_out_the_states_where_another_action_is_likely():
+    probs = jnp.array([[0.9, 0.05, 0.05, 0.0],  # the label (0) settled
+                       [0.5, 0.5, 0.0, 0.0],  # a coin between the label and action 1
+                       [0.25, 0.25, 0.25, 0.25],  # uniform: nothing speaks against it
+                       [0.1, 0.2, 0.7, 0.0]])  # another action likely, label or not
+    kept = learner.imitation_kept(probs, jnp.array([0, 0, 3, 2]), 1 / 3)
+    np.testing.assert_array_equal(np.asarray(kept), [1.0, 0.0, 1.0, 1.0])
+    assert float(learner.imitation_kept(probs[3:], jnp.array([1]), 1 / 3)[0]) == 0.0
+
+
+def test_imitation_gate_trains_its_head_alone_and_masks_the_margin_loss(memory):
+    """The gate's cloning head μ starts uniform (every state kept: the loss is the ungated
+    one), trains on the labels alone (not φ, not Q, not the inverse model), and a state it
+    leaves out adds nothing to the margin loss."""
+    cfg = dataclasses.replace(IDM, imitation_gate=0.5)  # (A = 3 here: 1/A = 1/3)
+    state = init(jax.random.key(24), cfg, SHAPE)
+    assert set(state.params) == {"encoder", "q", "idm", "gate"}
+    ungated = init(jax.random.key(24), IDM, SHAPE)
+    chex.assert_trees_all_equal(ungated.params, {k: v for k, v in state.params.items()
+                                                 if k != "gate"})
+    batch = make_batch(np.random.default_rng(24))
+    loss = jax.jit(learner.make_loss(cfg))
+    _, m = loss(state.params, state, batch, memory)
+    _, m0 = jax.jit(learner.make_loss(IDM))(ungated.params, ungated, batch, memory)
+    assert float(m["imitation_kept"]) == 1.0 and float(m0["imitation_kept"]) == 0.0
+    assert float(m["margin_loss"]) == pytest.approx(float(m0["margin_loss"]), rel=1e-6)
+    assert float(m["bc_loss"]) == pytest.approx(np.log(A), rel=1e-6)  # uniform μ
+    assert float(m["loss"]) == pytest.approx(float(m0["loss"] + m["bc_loss"]), rel=1e-5)
+    grads = jax.grad(lambda p: loss(p, state, batch, memory)[1]["bc_loss"])(state.params)
+    assert not _leaves_zero(grads["gate"])
+    assert all(_leaves_zero(grads[k]) for k in ("encoder", "q", "idm"))
+    # μ a coin between actions 0 and 1 everywhere: whatever the label, another action
+    # has ½ ≥ the gate, so every state is left out and the margin loss is 0.
+    coin = jax.tree.map(jnp.copy, state.params)
+    coin["gate"]["params"]["Dense_0"]["bias"] = jnp.array([50.0, 50.0] + [-50.0] * (A - 2))
+    _, m2 = loss(coin, state, batch, memory)
+    assert float(m2["imitation_kept"]) == 0.0 and float(m2["margin_loss"]) == 0.0
+    assert float(m0["margin_loss"]) > 0
+    with pytest.raises(ValueError, match="imitation_gate must exceed 1/num_actions"):
+        learner.make_loss(dataclasses.replace(IDM, imitation_gate=1 / 3))
+    new, metrics = jax.jit(learner.make_update(cfg))(state, batch, memory)
+    assert set(metrics) == set(learner.METRICS)
+    chex.assert_tree_all_finite((new.params, metrics))
+
+
 def test_dead_fraction_counts_the_units_no_state_activates():
     phi = jnp.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
     assert float(learner.dead_fraction(phi)) == 0.5

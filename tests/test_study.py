@@ -142,7 +142,7 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     assert s["chosen"] == ln
     assert f"Successor: `{ln}`." in study_report.markdown(study_report.build(tmp_path))
     # A challenger is promoted only if its worse task beats the successor's worse task.
-    (ch,) = study_report.CHALLENGERS
+    ch = study_report.CHALLENGERS[0]
     assert s["challengers"][ch]["promoted"] is None  # no units: not judged
     for worse, promoted in (([1.0, 2.0, 4.0], False), ([3.0, 4.0, 5.0], True)):
         for task, values in zip(study.TASKS, ([9.0, 10.0, 12.0], worse), strict=True):
@@ -271,3 +271,18 @@ def test_turn_reversals_tell_a_sweep_from_a_jitter():
     assert reversals(turns, np.array([3, 0, 1])) is None  # one sideways step: nothing to compare
     assert reversals(("MOVE_FORWARD", "ATTACK"), np.array([1, 2])) is None
     assert reversals(("ATTACK", "MOVE_RIGHT", "MOVE_LEFT"), np.array([2, 3, 3])) == 0.5
+
+
+def test_expert_view_finds_defend_centers_expert_turning_towards_what_is_off_screen():
+    """On basic the one monster is always on the screen; on defend_center the expert often
+    turns towards a monster the frame does not show (the real engine, privileged state)."""
+    from experiments import expert_view
+
+    basic = expert_view.probe(expert_view.Args(task="basic", episodes=2))
+    assert basic["sideways_steps"] > 0 and basic["target_off_screen"] == 0.0
+    assert sum(basic["actions"].values()) == pytest.approx(1.0, abs=1e-3)
+    dc = expert_view.probe(expert_view.Args(task="defend_center", episodes=1))
+    assert dc["target_off_screen"] > 0.1 and dc["no_monster_on_screen"] > 0.0
+    assert dc["actions_with_no_monster_on_screen"]["ATTACK"] == 0.0  # nothing to shoot
+    with pytest.raises(SystemExit, match="'health' aims at no monster"):
+        expert_view.probe(expert_view.Args(task="health"))
