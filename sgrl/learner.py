@@ -187,7 +187,7 @@ class Method:
     μ that knows only the labels' overall frequencies (at most 0.40 for any action of
     basic's and defend_center's experts) keeps every state; μ starts uniform. The gate
     must exceed 1/A. On defend_center the expert turns towards a monster off the screen on
-    41% of its turns (`python -m experiments.expert_view`): labels the frame cannot
+    40.5% of its turns (`python -m experiments.expert_view`): labels the frame cannot
     predict (docs/method.md)."""
 
 
@@ -508,7 +508,10 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     memory's allowed pairs, with ``fold_in(state.key, state.step)``: a function of the
     seed and the step. Gradients: the inverse-dynamics loss trains its own network
     only; the labels are constants; the margin loss reaches the Q head, and φ unless
-    ``cfg.margin_encoder`` is False.
+    ``cfg.margin_encoder`` is False. With ``cfg.imitation_gate``, a cloning head μ on
+    sg(φ) learns the labels ("bc_loss", its own gradient only) and the margin loss counts
+    only the states ``imitation_kept`` keeps (the mean over all states: a state left out
+    adds 0).
     """
     enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
     three = cfg.idm_frames == 3
