@@ -28,7 +28,7 @@ import numpy as np
 import tyro
 
 from sgrl import envs
-from sgrl.scripted import SCRIPTED, _monsters
+from sgrl.scripted import SCRIPTED, live_monsters
 from sgrl.tasks import get_task
 
 SIDEWAYS = ("TURN_RIGHT", "TURN_LEFT", "MOVE_RIGHT", "MOVE_LEFT")
@@ -70,7 +70,7 @@ def probe(args: Args) -> dict:
             while not done:
                 privileged = env.unwrapped.privileged_state()
                 action = policy(obs, privileged)
-                monsters = _monsters(privileged)
+                monsters = live_monsters(privileged)
                 rows.append((action, bool(monsters) and _on_screen(monsters[0]),
                              any(_on_screen(m) for m in monsters)))
                 obs, _, terminated, truncated, _ = env.step(action)

@@ -45,7 +45,7 @@ def _lateral(player: dict[str, float], obj: dict[str, Any]) -> float:
     return dx * math.sin(t) - dy * math.cos(t)
 
 
-def _monsters(privileged: dict[str, Any]) -> list[dict[str, Any]]:
+def live_monsters(privileged: dict[str, Any]) -> list[dict[str, Any]]:
     """Live monsters, nearest first."""
     return [o for o in privileged["objects"] if o["name"] in _MONSTERS]
 
@@ -84,7 +84,7 @@ class BasicExpert(_Expert):
     lead = 4.0
 
     def __call__(self, obs: np.ndarray, privileged: dict[str, Any]) -> int:
-        monsters = _monsters(privileged)
+        monsters = live_monsters(privileged)
         if not monsters:
             return self.action["NOOP"]
         player = privileged["player"]
@@ -112,7 +112,7 @@ class DefendCenterExpert(_Expert):
 
     def __call__(self, obs: np.ndarray, privileged: dict[str, Any]) -> int:
         self.wait = getattr(self, "wait", 0) - 1
-        monsters = _monsters(privileged)
+        monsters = live_monsters(privileged)
         if not monsters:
             return self.action["NOOP"]
         target = monsters[0]
@@ -161,7 +161,7 @@ class CorridorExpert(_Expert):
     def __call__(self, obs: np.ndarray, privileged: dict[str, Any]) -> int:
         player = privileged["player"]
         targets = [
-            m for m in _monsters(privileged)
+            m for m in live_monsters(privileged)
             if m["visible"] and m["distance"] < self.reach and abs(m["bearing"]) < 100
         ]  # fmt: skip
         if targets and privileged["variables"]["AMMO2"] > 0:
@@ -262,7 +262,7 @@ class PredictPositionExpert(_Expert):
             self.reset()
         if self.fired_at is not None:
             return self.action["NOOP"]  # the rocket is in flight: nothing left to do
-        targets = _monsters(privileged)
+        targets = live_monsters(privileged)
         aim = self._lead(privileged, targets[0]) if targets else None
         if aim is None:
             return self.action["NOOP"]
