@@ -57,7 +57,7 @@ def probe(args: Args) -> dict:
     if args.episodes < 1:
         raise SystemExit("expert_view: --episodes must be >= 1")
     task = get_task(args.task)
-    names = ["NOOP", *task.buttons]
+    names = list(task.action_names)
     sideways = [names.index(b) for b in SIDEWAYS if b in names]
     env = envs.make(args.task, "paper", privileged=True)
     policy = SCRIPTED[args.task](task)

@@ -273,11 +273,6 @@ PARTS = 3
 """The learning curve is cut into this many equal parts of its epochs."""
 
 
-def action_names(task: str) -> list[str]:
-    """The paper profile's action names of `task`: 0 presses nothing (`sgrl.tasks.Task`)."""
-    return ["NOOP", *get_task(task).buttons]
-
-
 def behaviour(by: dict[tuple[str, str, str], list[dict]], arm: str | None) -> dict[str, Any]:
     """Exploratory (read after the data was seen; no verdict): where `arm` and `dqn` differ
     on `BEHAVIOUR_STAGE`, per task where both have ≥ 2 seeds. `parts`: the mean evaluation
@@ -296,7 +291,7 @@ def behaviour(by: dict[tuple[str, str, str], list[dict]], arm: str | None) -> di
                  for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
         acts = {}
         if all(u.get("actions_late") for u in a + b):
-            for i, name in enumerate(action_names(task)):
+            for i, name in enumerate(get_task(task).action_names):
                 acts[name] = stats.difference(*([u["actions_late"][i] for u in us]
                                                 for us in (a, b)))
         out["tasks"][task] = {"parts": parts, "actions": acts}

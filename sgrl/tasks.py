@@ -57,6 +57,11 @@ class Task:
     render_hud: bool = False
     game_args: str = ""
 
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        """The name of each action index: 0 presses nothing ("NOOP"), i > 0 ``buttons[i - 1]``."""
+        return ("NOOP", *self.buttons)
+
 
 _ATTACK_TURN = ("ATTACK", "TURN_RIGHT", "TURN_LEFT")
 
