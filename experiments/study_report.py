@@ -332,13 +332,21 @@ def _p(p: float) -> str:
     return _num(p, ".3f" if p is None or not np.isfinite(p) or p >= 0.001 else ".1e")
 
 
-def _fmt_diff(d: dict) -> str:
+def _fmt_diff(d: dict, task: str) -> str:
+    f = f"+.{digits_of(task)}f"
     lo, hi = d["welch_ci95"]
     b_lo, b_hi = d["bootstrap_ci95"]
     if not np.isfinite(lo):  # fewer than 2 seeds in a group: a difference, no test
-        return f"{d['diff']:+.1f} (n < 2: no test) | — | — | —"
-    return (f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {_p(d['welch_p'])} | "
-            f"{_p(d['perm_p'])} | [{b_lo:+.1f}, {b_hi:+.1f}]")
+        return f"{d['diff']:{f}} (n < 2: no test) | — | — | —"
+    return (f"{d['diff']:{f}} [{lo:{f}}, {hi:{f}}] | {_p(d['welch_p'])} | "
+            f"{_p(d['perm_p'])} | [{b_lo:{f}}, {b_hi:{f}}]")
+
+
+def _fmt_test(d: dict, task: str) -> str:
+    """diff [Welch 95%], Welch p, perm. p, in the task's digits (`report.digits_of`)."""
+    f = f"+.{digits_of(task)}f"
+    return (f"{d['diff']:{f}} [{_num(d['welch_ci95'][0], f)}, {_num(d['welch_ci95'][1], f)}], "
+            f"{_p(d['welch_p'])}, {_p(d['perm_p'])}")
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -370,10 +378,11 @@ def markdown(report: dict[str, Any]) -> str:
                     "|---|---:|---|---:|---:|---|---:|---:|---|"]
             for r in trows:
                 d = r.get("vs_dqn")
-                diff = _fmt_diff(d["auc"]) if d else "— | — | — | —"
+                diff = _fmt_diff(d["auc"], task) if d else "— | — | — | —"
+                f = f".{digits_of(task)}f"
                 out.append(f"| `{r['arm']}` | {len(r['seeds'])} | "
-                           f"{', '.join(f'{x:.1f}' for x in r['auc'])} | "
-                           f"{np.mean(r['auc']):.1f} | {np.mean(r['final']):.1f} | {diff} |")
+                           f"{', '.join(f'{x:{f}}' for x in r['auc'])} | "
+                           f"{np.mean(r['auc']):{f}} | {np.mean(r['final']):{f}} | {diff} |")
             out += ["", f"![{task}, {stage}](study_{stage}_{task}.png)", "",
                     "Diagnostics (mean over seeds of each seed's second-half mean):", "",
                     "| arm | " + " | ".join(DIAGNOSTICS) + " |",
@@ -389,11 +398,8 @@ def markdown(report: dict[str, Any]) -> str:
                      "| hypothesis | arm − against | verdict | per task: diff [Welch 95%], "
                      "Welch p, perm. p |", "|---|---|---|---|"]
             for v in vs:
-                per = "; ".join(
-                    f"{t} {d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
-                    f"{_num(d['welch_ci95'][1], '+.1f')}], {_p(d['welch_p'])}, "
-                    f"{_p(d['perm_p'])} (n {d['n_a']}/{d['n_b']})"
-                    for t, d in v["auc"].items())
+                per = "; ".join(f"{t} {_fmt_test(d, t)} (n {d['n_a']}/{d['n_b']})"
+                                for t, d in v["auc"].items())
                 out.append(f"| {v['hypothesis']} | `{v['arm']}` − `{v['against']}` | "
                            f"**{v['verdict']}** | {per} |")
             out += ["", "H5 (runs too short and too few) is not an arm: the confirmation "
@@ -488,10 +494,8 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
            *head]
     for arm, per in t["speed_vs_dqn"].items():
         out.append(f"| `{arm}` | " + " | ".join(
-            f"{d['diff']:+.1f} [{_num(d['welch_ci95'][0], '+.1f')}, "
-            f"{_num(d['welch_ci95'][1], '+.1f')}], {_p(d['welch_p'])}, "
-            f"{_p(d['perm_p'])} ({d['n_a']}/{d['n_b']}; d80 "
-            f"{_num(d['detectable80'], '.1f')})" if (d := per.get(task))
+            f"{_fmt_test(d, task)} ({d['n_a']}/{d['n_b']}; d80 "
+            f"{_num(d['detectable80'], f'.{digits_of(task)}f')})" if (d := per.get(task))
             else "—" for task in tasks) + " |")
     return out + [""]
 

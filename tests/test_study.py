@@ -112,7 +112,10 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     assert tables["speed_vs_dqn"]["ours-l2"]["basic"]["n_a"] == 10
     assert "health" not in tables["speed_vs_dqn"]["ours-l2"]  # no ours-l2 unit there
     d80 = tables["speed_vs_dqn"]["ours-l2"]["basic"]["detectable80"]
-    assert 0 < d80 < 5 and f"(10/10; d80 {d80:.1f})" in text
+    assert 0 < d80 < 5 and f"(10/10; d80 {d80:.2f})" in text  # basic: report.digits_of's 2
+    small = {"diff": -0.0021, "welch_ci95": (-0.127, 0.1224), "welch_p": 0.848, "perm_p": 1.0}
+    assert (study_report._fmt_test(small, "predict_position")
+            == "-0.002 [-0.127, +0.122], 0.848, 1.000")
     assert "| dqn | 14.50 ± 0.96 (n=10) |" in text and "| paper: dqn | 82.5 |" in text
     # What the grid holds: every arm of the grid, run or not, per task and stage.
     cov = report["coverage"]
