@@ -289,3 +289,31 @@ def test_expert_view_finds_defend_centers_expert_turning_towards_what_is_off_scr
     assert dc["actions_with_no_monster_on_screen"]["ATTACK"] == 0.0  # nothing to shoot
     with pytest.raises(SystemExit, match="'health' aims at no monster"):
         expert_view.probe(expert_view.Args(task="health"))
+
+
+def test_bc_probe_holds_out_the_last_episodes_and_clones_the_expert(expert_file, tmp_path):
+    """The real dataset, network and engine: the held-out pairs are exactly the last
+    episodes', and a short clone reports agreements and test returns it measured."""
+    from experiments import bc_probe
+    from sgrl import datasets
+    from sgrl.config import preset
+
+    data = datasets.load_states(expert_file)
+    train, held = bc_probe.split(data, 0.1)
+    starts = data.episode_starts
+    first_held = starts[-max(1, round(0.1 * len(starts)))]
+    assert len(train) + len(held) == len(data.pairs) and len(held) > 0
+    assert (data.pairs[held, 0] >= first_held).all() and (data.pairs[train, 0] < first_held).all()
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = dataclasses.replace(preset("smoke"), agent="lfd", expert=str(expert_file))
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    out = bc_probe.probe(bc_probe.Args(str(run), steps=(20,), episodes=2))
+    assert out["held_out"] == len(held) and len(out["budgets"]) == 1
+    b = out["budgets"][0]
+    assert 0 <= b["agreement_train"] <= 1 and 0 <= b["agreement_held_out"] <= 1
+    assert -400 < b["return_mean"] < 100 and b["loss"] > 0  # basic's returns: −400 to ~95
+    with pytest.raises(SystemExit, match="no config.json"):
+        bc_probe.probe(bc_probe.Args(str(tmp_path)))
+    with pytest.raises(SystemExit, match="--episodes >= 2"):
+        bc_probe.probe(bc_probe.Args(str(run), episodes=1))
