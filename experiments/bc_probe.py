@@ -50,7 +50,8 @@ def split(data: datasets.ExpertStates, holdout: float) -> tuple[np.ndarray, np.n
     starts = np.asarray(data.episode_starts)
     if len(starts) < 2:
         raise SystemExit("bc_probe: the expert dataset has one episode; nothing to hold out")
-    first_held = starts[len(starts) - max(1, round(holdout * len(starts)))]
+    held_episodes = min(len(starts) - 1, max(1, round(holdout * len(starts))))
+    first_held = starts[len(starts) - held_episodes]
     held = np.asarray(data.pairs)[:, 0] >= first_held
     return np.flatnonzero(~held), np.flatnonzero(held)
 
@@ -71,8 +72,11 @@ def probe(args: Args) -> dict:
                          "0 < --holdout < 1")
     cfg = Config(**json.loads(path.read_text()))
     lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
-    data = datasets.load_states(cfg.expert, cfg.task, cfg.profile)
-    actions = datasets.load_actions(cfg.expert, cfg.task, cfg.profile)
+    try:
+        data = datasets.load_states(cfg.expert, cfg.task, cfg.profile)
+        actions = datasets.load_actions(cfg.expert, cfg.task, cfg.profile)
+    except datasets.DatasetError as e:  # the message names the file and how to re-create it
+        raise SystemExit(f"bc_probe: {e}") from None
     states = np.asarray(data.frames)[np.asarray(data.pairs)[:, 0]]
     train, held = split(data, args.holdout)
     freq = np.bincount(actions, minlength=lcfg.num_actions) / len(actions)

@@ -304,6 +304,8 @@ def test_bc_probe_holds_out_the_last_episodes_and_clones_the_expert(expert_file,
     first_held = starts[-max(1, round(0.1 * len(starts)))]
     assert len(train) + len(held) == len(data.pairs) and len(held) > 0
     assert (data.pairs[held, 0] >= first_held).all() and (data.pairs[train, 0] < first_held).all()
+    train_all_but_one, _ = bc_probe.split(data, 0.999)  # one episode is always kept to train
+    assert (data.pairs[train_all_but_one, 0] < starts[1]).all() and len(train_all_but_one) > 0
     run = tmp_path / "run"
     run.mkdir()
     cfg = dataclasses.replace(preset("smoke"), agent="lfd", expert=str(expert_file))
@@ -317,3 +319,7 @@ def test_bc_probe_holds_out_the_last_episodes_and_clones_the_expert(expert_file,
         bc_probe.probe(bc_probe.Args(str(tmp_path)))
     with pytest.raises(SystemExit, match="--episodes >= 2"):
         bc_probe.probe(bc_probe.Args(str(run), episodes=1))
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(
+        dataclasses.replace(cfg, expert=str(tmp_path / "gone.npz")))))
+    with pytest.raises(SystemExit, match="bc_probe: .*gone.npz: no such expert dataset"):
+        bc_probe.probe(bc_probe.Args(str(run)))
