@@ -18,8 +18,6 @@ reads the expert's actions, like `lfd`, and writes nothing.
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,9 +25,7 @@ import numpy as np
 import tyro
 
 from sgrl import datasets, envs, evaluation, selfteach
-from sgrl.config import Config
-from sgrl.runs import learner_config
-from sgrl.tasks import get_task
+from sgrl.runs import RunError, load_config
 
 
 @dataclasses.dataclass
@@ -63,15 +59,14 @@ def probe(args: Args) -> dict:
       {"train": training states, "held_out": held-out states, "budgets": [{"steps",
       "loss", "agreement_train", "agreement_held_out", "return_mean", "return_se"}]}.
     """
-    path = Path(args.run_dir) / "config.json"
-    if not path.exists():
-        raise SystemExit(f"bc_probe: {args.run_dir} has no config.json; pass a run directory "
-                         "(e.g. results/study/defend_center/lfd/seed10)")
     if not args.steps or min(args.steps) < 1 or args.episodes < 2 or not 0 < args.holdout < 1:
         raise SystemExit("bc_probe: --steps must be positive, --episodes >= 2 and "
                          "0 < --holdout < 1")
-    cfg = Config(**json.loads(path.read_text()))
-    lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
+    try:
+        cfg, lcfg = load_config(args.run_dir)
+    except RunError as e:
+        raise SystemExit(f"bc_probe: {e}; pass a run directory "
+                         "(e.g. results/study/defend_center/lfd/seed10)") from None
     try:
         data = datasets.load_states(cfg.expert, cfg.task, cfg.profile)
         actions = datasets.load_actions(cfg.expert, cfg.task, cfg.profile)

@@ -159,15 +159,20 @@ class Trained:
     step: int
 
 
-def load_trained(run_dir: str | os.PathLike) -> Trained:
-    """Loads a run directory's models for evaluation (no environment is started)."""
+def load_config(run_dir: str | os.PathLike) -> tuple[Config, L.LearnerConfig]:
+    """A run directory's `Config` (its `config.json`) and the `LearnerConfig` it trains."""
     path = Path(run_dir) / "config.json"
     if not path.exists():
         raise RunError(f"{run_dir} is not an sgrl run directory (no config.json)")
     cfg = Config(**json.loads(path.read_text()))
+    return cfg, learner_config(cfg, len(get_task(cfg.task, cfg.profile).action_names))
+
+
+def load_trained(run_dir: str | os.PathLike) -> Trained:
+    """Loads a run directory's models for evaluation (no environment is started)."""
+    cfg, lcfg = load_config(run_dir)
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     memory, _ = load_memory(cfg, seeds)
-    lcfg = learner_config(cfg, len(get_task(cfg.task, cfg.profile).buttons) + 1)
     state = jax.vmap(lambda k: L.init(k, lcfg))(jax.vmap(jax.random.key)(jnp.asarray(seeds)))
     target = {"train": state, "cache": memory.cache, "mask": memory.mask,
               "best_params": state.params}
