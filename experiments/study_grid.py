@@ -122,6 +122,11 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                          "for another action (none at ½ or more under a "
                                          "cloning head on φ): defend_center's expert turns "
                                          "towards monsters off the screen"),
+    "beyond-disc": ("beyond-disc", {},
+                    "dqn with potential-based shaping, Φ = D(s) of a discriminator of the "
+                    "expert's frames from the agent's: the expert's states by what they "
+                    "show, not by the actions they can be labelled with (lfd on "
+                    "defend_center)"),
 }
 STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
 TASKS = ("basic", "defend_center")
@@ -134,10 +139,12 @@ SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 """The configurations beyond the paper one of which the confirmation stage trains on both
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
 one successor is chosen") to the screening units."""
-CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated")
+CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
+               "beyond-disc")
 """Configurations designed after the confirmation stage began (docs/method.md, "When the
-decay arm earns its own confirmation" and "The gated arm, and when it earns its
-confirmation"): screened like every arm, and promoted to a confirmation on seeds 20–29
-only if their smaller t beats the successor's."""
+decay arm earns its own confirmation", "The gated arm, and when it earns its
+confirmation" and "The discriminator arm, and when it earns its confirmation"): screened
+like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
+beats the successor's."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

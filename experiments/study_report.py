@@ -48,7 +48,7 @@ DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac
                "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
                "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm", "idm_acc",
                "margin_loss", "imitation_scale", "imitation_kept",
-               "phi_dead_frac")
+               "phi_dead_frac", "disc_expert", "disc_agent", "shaping_mean")
 # (hypothesis, the arm whose change tests it, against which arm, the direction that
 # supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
 HYPOTHESES = (
@@ -92,6 +92,8 @@ HYPOTHESES = (
      "speak for another action, is faster than dqn", "beyond-idm3-balanced-td-ln-gated", "dqn", +1),
     ("B17 ... and faster than B11's successor, which imitates every expert state",
      "beyond-idm3-balanced-td-ln-gated", "beyond-idm3-balanced-td-ln", +1),
+    ("B18 potential-based shaping by a discriminator of the expert's states (Φ = D(s)) "
+     "makes dqn faster", "beyond-disc", "dqn", +1),
 )
 
 SUCCESSOR_STAGE = "screen"

@@ -20,6 +20,7 @@ from sgrl.learner import (
     IMITATION_SCALES,
     IMITATIONS,
     PHI_NORMS,
+    SHAPINGS,
     SUBGOALS,
     TPG_RETURNS,
     Method,
@@ -44,6 +45,9 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     # DQN and the expert's states labelled by an inverse-dynamics model of the agent's
     # own transitions (`sgrl.learner.Method.imitation`; no memory, no sub-goals).
     "beyond-idm": ("dqn", {"imitation": "idm"}),
+    # DQN and potential-based shaping by a discriminator of the expert's states from the
+    # agent's (`sgrl.learner.Method.shaping`; no memory cache, no sub-goals).
+    "beyond-disc": ("dqn", {"shaping": "disc"}),
 }
 AGENTS = tuple(AGENT_TABLE)
 PRESETS = ("paper", "cpu", "smoke")
@@ -76,8 +80,8 @@ class Config(Method):
     agent: str = "ours"
     """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped),
     or beyond the paper: beyond-pixels (similarity = pixels), beyond-pixel-guidance (and
-    guidance_space = pixels, guidance_scale = reward) and beyond-idm (dqn with
-    imitation = idm)."""
+    guidance_space = pixels, guidance_scale = reward), beyond-idm (dqn with
+    imitation = idm) and beyond-disc (dqn with shaping = disc)."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
@@ -256,6 +260,10 @@ def _check(cfg: Config) -> None:
         (cfg.imitation_scale in IMITATION_SCALES, "imitation_scale",
          f"must be one of {IMITATION_SCALES}"),
         (cfg.phi_norm in PHI_NORMS, "phi_norm", f"must be one of {PHI_NORMS}"),
+        (cfg.shaping in SHAPINGS, "shaping", f"must be one of {SHAPINGS}"),
+        (cfg.shaping == "none" or learner_agent(cfg.agent) == "dqn", "shaping",
+         f"{cfg.shaping!r} needs the dqn learner (--agent beyond-disc, or dqn)"),
+        (cfg.shaping_weight >= 0, "shaping_weight", "must be >= 0"),
         (cfg.huber_delta is None or cfg.huber_delta > 0, "huber_delta",
          "must be > 0 (or None for the squared loss)"),
         (cfg.timeout is None or cfg.timeout >= 4, "timeout", "must be >= 4 tics"),

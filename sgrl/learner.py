@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from sgrl import losses, networks, subgoals
-from sgrl.networks import DQNHead, Encoder, FactorizedQ, InverseDynamics, PolicyHead
+from sgrl.networks import Discriminator, DQNHead, Encoder, FactorizedQ, InverseDynamics, PolicyHead
 from sgrl.subgoals import Memory
 
 AGENTS = ("ours", "dqn", "lfd")
@@ -47,9 +47,11 @@ GUIDANCE_SPACES = ("features", "pixels", "constant")
 IMITATIONS = ("none", "idm")
 IMITATION_SCALES = ("fixed", "td")
 PHI_NORMS = ("none", "layer")
+SHAPINGS = ("none", "disc")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
-           "imitation_scale", "imitation_kept", "phi_dead_frac")
+           "imitation_scale", "imitation_kept", "phi_dead_frac", "disc_loss",
+           "disc_expert", "disc_agent", "shaping_mean")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
 
 sg = jax.lax.stop_gradient
@@ -189,6 +191,18 @@ class Method:
     must exceed 1/A. On defend_center the expert turns towards a monster off the screen on
     40.5% of its turns (`python -m experiments.expert_view`): labels the frame cannot
     predict (docs/method.md)."""
+    shaping: str = "none"
+    """Beyond the paper (``SHAPINGS``), for the dqn learner only (agent ``beyond-disc``):
+    "none", or "disc", potential-based shaping by a state discriminator. D(s), a network
+    of its own, learns to tell the expert's frames (drawn from the memory) from the
+    replay batch's; the n-step target gains ``shaping_weight`` · (γ^m Φ(s_{t+m}) − Φ(s_t))
+    with Φ = D of the target network's discriminator (Φ = 0 after a termination). It
+    rewards the steps into states that look like the expert's, by what the frames show,
+    and leaves the task's optimal policies as they are (``losses.potential_shaping``).
+    The expert's actions are never read."""
+    shaping_weight: float = 1.0
+    """The potential's weight ("disc"): Φ ∈ (0, 1), so a step from a state D gives 0 to
+    one it gives 1 is worth this much task reward (a kill, on defend_center)."""
 
 
 SEED_VMAPS = ("map", "loop", "batched")
@@ -335,6 +349,9 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
         if cfg.imitation_gate > 0:  # μ starts uniform (zeros): it keeps every state at first
             shapes = jax.eval_shape(PolicyHead(cfg.num_actions).init, k_ext, phi)
             params["gate"] = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    if cfg.shaping == "disc":  # its own key: dqn's and beyond-idm's inits stay as they were
+        params["disc"] = _disc(cfg).init(jax.random.fold_in(k_ext, 1),
+                                         jnp.zeros((1, *obs_shape), jnp.uint8))
     hparams = {
         "gamma": jnp.float32(cfg.gamma), "beta": jnp.float32(cfg.beta),
         "target_period": jnp.int32(cfg.target_period),
@@ -433,19 +450,54 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
     q_t = head.apply(params["q"], phi_t)  # [B, A]
     q_tpn = head.apply(tp["q"], enc.apply(tp["encoder"], batch.obs_tpn))
     target = _targets(cfg, state.hparams, batch, q_tpn, 0.0)  # no guidance for DQN
+    extra = {}
+    if cfg.shaping == "disc":
+        shaping, extra = _disc_shaping(params, state, batch, memory, cfg)
+        target = target + cfg.shaping_weight * shaping
     td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
-    loss, extra = jnp.mean(td), {}
+    loss = jnp.mean(td) + extra.get("disc_loss", 0.0)
     if cfg.imitation == "idm":
         q_a = jnp.take_along_axis(q_t, batch.action[:, None], -1)[:, 0]
         scale = imitation_scale(cfg, target - q_a)
-        extra = _idm_imitation(params, state, batch, memory, cfg, scale)
+        imitation = _idm_imitation(params, state, batch, memory, cfg, scale)
         weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
-        loss = (loss + extra["idm_loss"] + extra.get("bc_loss", 0.0)
-                + weight * scale * extra["margin_loss"])
-        extra["imitation_scale"] = scale
+        loss = (loss + imitation["idm_loss"] + imitation.get("bc_loss", 0.0)
+                + weight * scale * imitation["margin_loss"])
+        extra.update(imitation, imitation_scale=scale)
     return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
                           target_mean=jnp.mean(target), phi_dead_frac=dead_fraction(phi_t),
                           **extra)
+
+
+def _disc(cfg: LearnerConfig) -> Discriminator:
+    return Discriminator(cfg.hidden, block=cfg.backend.update_block)
+
+
+def _disc_shaping(params, state: TrainState, batch: Batch, memory: Memory,
+                  cfg: LearnerConfig):
+    """``shaping="disc"``: the shaping term f32[B] (``losses.potential_shaping``, Φ = D of
+    the target network's discriminator: it moves with the target network, not at every
+    update) and the discriminator's loss and diagnostics.
+
+    The discriminator trains on the replay batch's s_t (label 0) and as many expert frames
+    (label 1), the first frames of pairs drawn uniformly from the memory with
+    ``fold_in(fold_in(state.key, state.step), 1)`` (the inverse model's draw is
+    ``fold_in(state.key, state.step)``). Its loss trains its own parameters only: the
+    shaping is a constant of the TD loss.
+    """
+    disc = _disc(cfg)
+    key = jax.random.fold_in(jax.random.fold_in(state.key, state.step), 1)
+    s_e = memory.frames[draw_expert_pairs(key, memory, batch.obs.shape[0])[:, 0]]
+    logit_e, logit_a = disc.apply(params["disc"], s_e), disc.apply(params["disc"], batch.obs)
+    tp = state.target_params["disc"]
+    pot_t = jax.nn.sigmoid(disc.apply(tp, batch.obs))
+    pot_tpn = jax.nn.sigmoid(disc.apply(tp, batch.obs_tpn))
+    shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
+        pot_t, pot_tpn, batch.terminated, batch.truncated, state.hparams["gamma"])
+    return shaping, dict(disc_loss=losses.discriminator_loss(logit_e, logit_a),
+                         disc_expert=jnp.mean(jax.nn.sigmoid(logit_e)),
+                         disc_agent=jnp.mean(jax.nn.sigmoid(logit_a)),
+                         shaping_mean=jnp.mean(shaping))
 
 
 def dead_fraction(phi: jax.Array) -> jax.Array:
@@ -577,6 +629,9 @@ def make_loss(cfg: LearnerConfig):
     if cfg.imitation not in IMITATIONS or (cfg.imitation != "none" and cfg.agent != "dqn"):
         raise ValueError(f"imitation must be one of {IMITATIONS}, and 'idm' needs the dqn "
                          f"learner; got {cfg.imitation!r} with {cfg.agent!r}")
+    if cfg.shaping not in SHAPINGS or (cfg.shaping != "none" and cfg.agent != "dqn"):
+        raise ValueError(f"shaping must be one of {SHAPINGS}, and 'disc' needs the dqn "
+                         f"learner; got {cfg.shaping!r} with {cfg.agent!r}")
     if 0 < cfg.imitation_gate <= 1 / cfg.num_actions:
         raise ValueError(f"imitation_gate must exceed 1/num_actions = {1 / cfg.num_actions:.3g}"
                          f" (a uniform μ would leave every state out); got {cfg.imitation_gate}")

@@ -9,6 +9,8 @@ trains is decided by the ``stop_gradient`` calls here and in ``sgrl.learner``:
 * ``tpg_loss`` trains whatever produced ``g_tm1`` (the extractor W^k, W^v); the
   realized direction and the return are constants (as in FeUdal).
 * ``bc_loss`` trains whatever produced ``logits_tm1`` (encoder + policy head).
+* ``discriminator_loss`` trains whatever produced the logits (the discriminator);
+  ``potential_shaping`` is a constant, like the target it is added to.
 """
 
 import chex
@@ -70,14 +72,55 @@ def n_step_target(r_t: jax.Array, guidance_t: jax.Array, terminated_t: jax.Array
     """
     chex.assert_rank([r_t, guidance_t, terminated_t, truncated_t, q_tpn], 1)
     chex.assert_equal_shape([r_t, guidance_t, terminated_t, truncated_t])
-    ends = jnp.maximum(terminated_t, truncated_t)
-    # alive_k = 1 until (and including) the first end of the window.
-    alive = jnp.cumprod(jnp.concatenate([jnp.ones((1,)), 1.0 - ends[:-1]]))
+    alive, m, kept = _window(terminated_t, truncated_t)
     steps = jnp.arange(r_t.shape[0], dtype=r_t.dtype)
     discounted = jnp.sum(alive * gamma**steps * (r_t + beta * guidance_t))
-    m = jnp.sum(alive)
-    bootstrap = (1.0 - jnp.sum(alive * terminated_t)) * gamma**m * jnp.max(q_tpn)
+    bootstrap = kept * gamma**m * jnp.max(q_tpn)
     return jax.lax.stop_gradient(discounted + bootstrap)
+
+
+def _window(terminated_t: jax.Array, truncated_t: jax.Array):
+    """(alive f32[n], m f32[], kept f32[]) of an n-step window: alive_k = 1 until (and
+    including) the first end, m = Σ alive (the steps to s_{t+m}), kept = 0 if the window
+    ended by termination (no value after it), else 1."""
+    ends = jnp.maximum(terminated_t, truncated_t)
+    alive = jnp.cumprod(jnp.concatenate([jnp.ones((1,)), 1.0 - ends[:-1]]))
+    return alive, jnp.sum(alive), 1.0 - jnp.sum(alive * terminated_t)
+
+
+def potential_shaping(pot_tm1: jax.Array, pot_tpn: jax.Array, terminated_t: jax.Array,
+                      truncated_t: jax.Array, gamma: jax.Array) -> jax.Array:
+    """Σ_{k<m} γ^k F_k for potential-based shaping F = γ Φ(s') − Φ(s) (Ng et al. 1999):
+    the sum telescopes to γ^m Φ(s_{t+m}) − Φ(s_t), with Φ = 0 after a termination (so
+    every episode's shaped return differs from its own by −Φ(s_0) alone, and the optimal
+    policies are the task's) and Φ(s_{t+m}) kept on truncation.
+
+    Args:
+      pot_tm1: f32[], Φ(s_t); pot_tpn: f32[], Φ(s_{t+m}) (m as in ``n_step_target``).
+      terminated_t, truncated_t: f32[n], the window's ends.
+      gamma: f32[] discount.
+
+    Returns:
+      f32[], with no gradient: add it, weighted, to the n-step target.
+    """
+    chex.assert_rank([pot_tm1, pot_tpn, terminated_t, truncated_t], [0, 0, 1, 1])
+    _, m, kept = _window(terminated_t, truncated_t)
+    return jax.lax.stop_gradient(kept * gamma**m * pot_tpn - pot_tm1)
+
+
+def discriminator_loss(logit_expert: jax.Array, logit_agent: jax.Array) -> jax.Array:
+    """Logistic loss of a state discriminator D = sigmoid(logit): expert states are 1,
+    the agent's 0, each half weighing ½ whatever its size.
+
+    Args:
+      logit_expert: f32[E], logits of expert states; logit_agent: f32[B], the agent's.
+
+    Returns:
+      f32[], ½ mean −log D(ŝ) + ½ mean −log(1 − D(s)).
+    """
+    chex.assert_rank([logit_expert, logit_agent], 1)
+    return 0.5 * (jnp.mean(jax.nn.softplus(-logit_expert))
+                  + jnp.mean(jax.nn.softplus(logit_agent)))
 
 
 def td_loss(q_tm1: jax.Array, a_tm1: jax.Array, target_tm1: jax.Array,

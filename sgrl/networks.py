@@ -1,4 +1,5 @@
-"""Networks of the method (flax.linen): the encoder φ and the three heads.
+"""Networks of the method (flax.linen): the encoder φ and the three heads (and,
+beyond the paper, an inverse-dynamics model and a state discriminator).
 
 The encoder has exactly the paper's four layers (conv32 5×5 → max-pool 3×3/2 →
 conv32 3×3 → pool → conv64 2×2 → pool → dense H, ReLU after each). Convolutions
@@ -143,6 +144,21 @@ class InverseDynamics(nn.Module):
         x = jnp.concatenate([obs, obs_next], axis=-1)
         phi = Encoder(self.hidden, self.block, self.channels, name="encoder")(x)
         return nn.Dense(self.num_actions)(phi)
+
+
+class Discriminator(nn.Module):
+    """Beyond the paper: the logit of D(s), the odds that a frame is the expert's, u8[B, h,
+    w, 1] → f32[B] (``shaping="disc"``). Its own encoder (the paper's layers, narrower, as
+    the inverse model's), apart from φ, computed by the same ``block`` as φ."""
+
+    hidden: int = 64
+    block: Block = conv_pool_block
+    channels: Sequence[int] = (16, 32, 32)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        phi = Encoder(self.hidden, self.block, self.channels, name="encoder")(obs)
+        return nn.Dense(1)(phi)[:, 0]
 
 
 class PolicyHead(nn.Module):

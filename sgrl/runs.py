@@ -88,11 +88,11 @@ def load_replay(run_dir: str | os.PathLike, trained: Trained) -> dict[str, np.nd
 def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
     """The [S]-seeded expert memory, and the expert's actions for `lfd` (else None).
 
-    `dqn` reads no expert data (unless `imitation` asks for the expert's states): it gets a
-    one-pair, fully masked memory.
+    `dqn` reads no expert data (unless `imitation` or `shaping` asks for the expert's
+    states): it gets a one-pair, fully masked memory.
     """
     S = len(seeds)
-    if learner_agent(cfg.agent) == "dqn" and cfg.imitation == "none":
+    if learner_agent(cfg.agent) == "dqn" and cfg.imitation == "none" and cfg.shaping == "none":
         memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
                                       mask=np.zeros(1, bool), hidden=cfg.hidden)
         return subgoals.broadcast_seeds(memory, S), None

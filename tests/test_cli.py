@@ -144,7 +144,8 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,
                 top_k=3, guidance_scale="reward", beta=0.1, guidance_space="pixels",
-                imitation_weight=0.5, margin=0.4, imitation_decay=300, imitation_gate=0.4)
+                imitation_weight=0.5, margin=0.4, imitation_decay=300, imitation_gate=0.4,
+                shaping_weight=0.3)
     lcfg = learner_config(resolve(dataclasses.replace(preset("smoke"), **over)), 4)
     assert {k: getattr(lcfg, k) for k in over} == over
     with pytest.raises(ConfigError, match="--similarity must be one of"):
@@ -191,3 +192,8 @@ def test_an_agent_is_one_entry_of_the_agent_table():
     assert resolve(Config(agent="beyond-idm")).imitation == "idm"
     with pytest.raises(ConfigError, match="--imitation 'idm' needs the dqn learner"):
         resolve(Config(agent="ours", imitation="idm"))
+    assert resolve(Config(agent="beyond-disc")).shaping == "disc"
+    with pytest.raises(ConfigError, match="--shaping 'disc' needs the dqn learner"):
+        resolve(Config(agent="ours-no-guidance", shaping="disc"))
+    with pytest.raises(ConfigError, match="--shaping-weight must be >= 0"):
+        resolve(Config(agent="beyond-disc", shaping_weight=-1.0))

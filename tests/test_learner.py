@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgrl import kernels, learner, subgoals
+from sgrl import kernels, learner, losses, subgoals
 from sgrl.kernels import native
 from sgrl.learner import Batch, LearnerConfig
 
@@ -613,3 +613,71 @@ def test_learning_check_three_frames_read_an_action_that_shows_late(frames, bala
         assert agree >= 0.9, f"greedy Q matches the expert on {agree:.0%} of its states"
     else:
         assert float(metrics["idm_acc"]) < 0.6, "two frames cannot see a_t"
+
+
+DISC = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
+                     shaping="disc", backend=kernels.backend())
+
+
+def test_shaping_gradient_routing_and_target(memory):
+    """disc: the discriminator's loss trains the discriminator only; TD trains φ and Q, not
+    the discriminator; the target is dqn's plus shaping_weight · (γ^m Φ(s_{t+m}) − Φ(s_t))
+    with Φ the target discriminator's D; dqn's own parameters start as plain dqn's."""
+    state = init(jax.random.key(23), DISC, SHAPE)
+    assert set(state.params) == {"encoder", "q", "disc"}
+    plain_cfg = dataclasses.replace(DISC, shaping="none")
+    plain = init(jax.random.key(23), plain_cfg, SHAPE)
+    chex.assert_trees_all_equal({k: state.params[k] for k in ("encoder", "q")}, plain.params)
+    loss = learner.make_loss(DISC)
+    batch = make_batch(np.random.default_rng(23))
+
+    def grad_of(params, term):
+        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
+    disc, td = jax.jit(lambda p: [grad_of(p, t) for t in ("disc_loss", "td_loss")])(
+        state.params)
+    assert _leaves_zero(disc["encoder"]) and _leaves_zero(disc["q"])
+    assert not _leaves_zero(disc["disc"])
+    assert _leaves_zero(td["disc"]) and not _leaves_zero(td["encoder"])
+    _, m = jax.jit(loss)(state.params, state, batch, memory)
+    _, m_plain = jax.jit(learner.make_loss(plain_cfg))(plain.params, plain, batch, None)
+    d = learner._disc(DISC)
+    pot = [jax.nn.sigmoid(d.apply(state.target_params["disc"], o)) for o in
+           (batch.obs, batch.obs_tpn)]
+    shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
+        *pot, batch.terminated, batch.truncated, DISC.gamma)
+    np.testing.assert_allclose(float(m["target_mean"]), float(m_plain["target_mean"])
+                               + DISC.shaping_weight * float(jnp.mean(shaping)), rtol=1e-5)
+    assert float(m_plain["disc_loss"]) == 0.0
+    assert float(m["disc_loss"]) > 0 and 0 < float(m["disc_expert"]) < 1
+    new, metrics = jax.jit(learner.make_update(DISC))(state, batch, memory)
+    assert set(metrics) == set(learner.METRICS)
+    chex.assert_tree_all_finite((new.params, metrics))
+    with pytest.raises(ValueError, match="shaping"):
+        learner.make_loss(dataclasses.replace(CFG, shaping="disc"))
+
+
+def test_learning_check_the_discriminator_tells_the_experts_frames_and_shapes_towards_them():
+    """Expert frames are bright, the agent's dark: D comes to tell them apart, and a step
+    from a dark frame into a bright one earns a positive shaping term, the reverse a
+    negative one (no reward at all)."""
+    rng = np.random.default_rng(24)
+    bright = rng.integers(160, 256, (41, *SHAPE), dtype=np.uint8)
+    mem = subgoals.make_memory(bright, np.stack([np.arange(40), np.arange(1, 41)], 1))
+    state = init(jax.random.key(24), DISC, SHAPE)
+    update = jax.jit(learner.make_update(DISC))
+    zeros = np.zeros((B, N_STEP), np.float32)
+
+    def dark():
+        return rng.integers(0, 96, (B, *SHAPE), dtype=np.uint8)
+    for _ in range(150):
+        obs = dark()
+        state, metrics = update(state, Batch(obs, np.zeros(B, np.int32), obs, zeros, zeros,
+                                             zeros, zeros, dark()), mem)
+    assert float(metrics["disc_expert"]) > 0.9 and float(metrics["disc_agent"]) < 0.1
+    d, tp = learner._disc(DISC), state.target_params["disc"]
+    pot_dark = jax.nn.sigmoid(d.apply(tp, dark()))
+    pot_bright = jax.nn.sigmoid(d.apply(tp, bright[:B]))
+    shape = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))
+    up = shape(pot_dark, pot_bright, zeros, zeros, DISC.gamma)
+    down = shape(pot_bright, pot_dark, zeros, zeros, DISC.gamma)
+    assert float(jnp.min(up)) > 0.5 and float(jnp.max(down)) < -0.5

@@ -187,3 +187,38 @@ class ClassBalancedMeanTest(chex.TestCase):
         label = jnp.array([0, 0, 0, 2], jnp.int32)
         grad = jax.grad(losses.class_balanced_mean)(jnp.ones(4), label, 3)
         chex.assert_trees_all_close(grad, jnp.array([1 / 6, 1 / 6, 1 / 6, 1 / 2]), rtol=1e-6)
+
+
+class PotentialShapingTest(chex.TestCase):
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_the_window_sum_of_shaping_rewards_telescopes(self):
+        """Σ_{k<m} γ^k (γ Φ(s_{k+1}) − Φ(s_k)) step by step, with Φ = 0 after a termination,
+        equals γ^m Φ(s_{t+m}) − Φ(s_t), the one term the target adds."""
+        rng = np.random.default_rng(7)
+        _, _, term, trunc, _ = _random_windows(rng, 32, 5, 2)
+        pots = rng.uniform(0, 1, size=(32, 6)).astype(np.float32)  # Φ(s_t..s_{t+5})
+        fn = self.variant(jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None)))
+        oracle = []
+        for p, te, tr in zip(pots, term, trunc, strict=True):
+            total, gamma = 0.0, 0.9
+            for k in range(5):
+                ended_here = te[k] or tr[k]
+                nxt = 0.0 if te[k] else p[k + 1]
+                total += gamma**k * (gamma * nxt - p[k])
+                if ended_here:
+                    break
+            oracle.append(total)
+        m = np.array([int(np.argmax(np.maximum(te, tr))) + 1 if np.maximum(te, tr).any()
+                      else 5 for te, tr in zip(term, trunc, strict=True)])
+        ours = fn(jnp.asarray(pots[:, 0]), jnp.asarray(pots[np.arange(32), m]), term, trunc,
+                  0.9)
+        chex.assert_trees_all_close(ours, np.array(oracle, np.float32), rtol=1e-5, atol=1e-6)
+        assert np.any(term.any(1)) and np.any(trunc.any(1)), "both ends must be exercised"
+
+    def test_discriminator_loss_is_the_mean_of_the_two_halves_log_losses(self):
+        e, a = jnp.array([0.0, 2.0]), jnp.array([-1.0, 0.5, 3.0])
+        want = 0.5 * (np.mean(-np.log(1 / (1 + np.exp(-np.array([0.0, 2.0])))))
+                      + np.mean(-np.log(1 - 1 / (1 + np.exp(-np.array([-1.0, 0.5, 3.0]))))))
+        chex.assert_trees_all_close(losses.discriminator_loss(e, a), np.float32(want),
+                                    rtol=1e-5)
