@@ -257,6 +257,8 @@ def _check(cfg: Config) -> None:
         (cfg.margin >= 0, "margin", "must be >= 0"),
         (0 <= cfg.imitation_gate < 1, "imitation_gate",
          "must lie in [0, 1) (0: every labelled expert state is imitated)"),
+        (cfg.imitation_gate == 0 or cfg.imitation == "idm", "imitation_gate",
+         "gates the inverse model's imitation: it needs --imitation idm (--agent beyond-idm)"),
         (cfg.imitation_scale in IMITATION_SCALES, "imitation_scale",
          f"must be one of {IMITATION_SCALES}"),
         (cfg.phi_norm in PHI_NORMS, "phi_norm", f"must be one of {PHI_NORMS}"),

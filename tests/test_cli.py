@@ -144,7 +144,7 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,
                 top_k=3, guidance_scale="reward", beta=0.1, guidance_space="pixels",
-                imitation_weight=0.5, margin=0.4, imitation_decay=300, imitation_gate=0.4,
+                imitation_weight=0.5, margin=0.4, imitation_decay=300,
                 shaping_weight=0.3)
     lcfg = learner_config(resolve(dataclasses.replace(preset("smoke"), **over)), 4)
     assert {k: getattr(lcfg, k) for k in over} == over
@@ -154,6 +154,8 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
         resolve(Config(agent="beyond-idm", imitation="idm", imitation_decay=-1))
     with pytest.raises(ConfigError, match="--imitation-gate must lie in"):
         resolve(Config(agent="beyond-idm", imitation="idm", imitation_gate=1.0))
+    with pytest.raises(ConfigError, match="--imitation-gate gates the inverse model"):
+        resolve(Config(agent="dqn", imitation_gate=0.5))
     gated = resolve(Config(agent="beyond-idm", imitation="idm", imitation_gate=0.25))
     with pytest.raises(ConfigError, match="--imitation-gate 0.25 must exceed 1/4"):
         learner_config(gated, 4)  # a uniform μ gives each of 4 actions 1/4
