@@ -266,6 +266,24 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
         assert all(-1 <= x <= 1 for x in out[f"guidance_expert_{space}"] if x == x)
 
 
+def test_returns_to_go_walk_the_ring_and_know_only_finished_episodes():
+    from experiments.disc_probe import returns_to_go
+
+    # Ring order from the oldest slot (head + 1 = 3): episode A (slots 3, 4, terminated at
+    # 4), its last frame (5), episode B (6, 7, timed out at 7), its last frame (0), the
+    # unfinished episode C (1) and the head (2).
+    reward = np.array([0.0, 5.0, 0.0, 1.0, 2.0, 0.0, 1.0, 3.0], np.float32)
+    ended = np.array([0, 0, 0, 0, 1, 0, 0, 1], bool)
+    valid = np.array([0, 1, 0, 1, 1, 0, 1, 1], bool)
+    G, known = returns_to_go(reward, ended, valid, head=2, gamma=0.5)
+    np.testing.assert_array_equal(known, [0, 0, 0, 1, 1, 0, 1, 1])
+    np.testing.assert_allclose(G[[3, 4, 6, 7]], [1 + 0.5 * 2, 2, 1 + 0.5 * 3, 3])
+    # One step earlier: B has not ended, and its next frame is the head (slot 7).
+    valid[7], ended[7] = False, False
+    G, known = returns_to_go(reward, ended, valid, head=7, gamma=0.5)
+    assert not known[6] and not known[7] and known[3] and known[4]
+
+
 def test_turn_reversals_tell_a_sweep_from_a_jitter():
     from experiments.policy_probe import reversals
 
