@@ -16,7 +16,6 @@ A `dqn` run (no discriminator) prints the Q row alone.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -66,13 +65,11 @@ def returns_to_go(reward: np.ndarray, ended: np.ndarray, valid: np.ndarray, head
 
 
 def main(args: Args) -> None:
-    hint = "pass a run directory that holds checkpoints (runs/study/<task>/<arm>/seed<k>)"
-    if not (Path(args.run_dir) / "checkpoints").is_dir():  # (a committed unit has none)
-        raise SystemExit(f"disc_probe: {args.run_dir} has no checkpoints; {hint}")
     try:
         trained = load_trained(args.run_dir)
-    except RunError as e:  # no config.json, or no readable checkpoint
-        raise SystemExit(f"disc_probe: {e}; {hint}") from None
+    except RunError as e:  # no config.json, or no checkpoint (a committed unit has none)
+        raise SystemExit(f"disc_probe: {e}; pass a run directory that holds checkpoints "
+                         "(runs/study/<task>/<arm>/seed<k>)") from None
     lcfg = trained.lcfg
     if lcfg.agent != "dqn":
         raise SystemExit(f"disc_probe: {args.run_dir} is not a dqn-learner run (learner "

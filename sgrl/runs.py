@@ -171,6 +171,8 @@ def load_config(run_dir: str | os.PathLike) -> tuple[Config, L.LearnerConfig]:
 def load_trained(run_dir: str | os.PathLike) -> Trained:
     """Loads a run directory's models for evaluation (no environment is started)."""
     cfg, lcfg = load_config(run_dir)
+    if not (Path(run_dir) / "checkpoints").is_dir():  # (a Checkpointer would create it)
+        raise RunError(f"{run_dir} has no checkpoint yet")
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     memory, _ = load_memory(cfg, seeds)
     state = jax.vmap(lambda k: L.init(k, lcfg))(jax.vmap(jax.random.key)(jnp.asarray(seeds)))

@@ -81,3 +81,20 @@ def test_only_lfd_reads_expert_actions(expert_file, tmp_path, monkeypatch):
     assert calls == []  # ours has no path to the expert's actions
     train(dataclasses.replace(base, agent="lfd", run_dir=str(tmp_path / "lfd")))
     assert calls == [str(expert_file)]
+
+
+def test_a_run_directory_without_checkpoints_is_refused_and_left_as_it_was(tmp_path):
+    """A committed unit holds its config.json and no checkpoints: load_trained names the
+    problem and creates nothing there (probes read it this way)."""
+    import shutil
+    from pathlib import Path
+
+    from sgrl.runs import RunError, load_config, load_trained
+
+    unit = Path(__file__).parents[1] / "results/study/defend_center/dqn/seed0"
+    shutil.copy(unit / "config.json", tmp_path / "config.json")
+    cfg, lcfg = load_config(tmp_path)
+    assert (cfg.task, lcfg.agent, lcfg.num_actions) == ("defend_center", "dqn", 4)
+    with pytest.raises(RunError, match="has no checkpoint yet"):
+        load_trained(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]
