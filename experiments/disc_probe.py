@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import tyro
 from scipy import stats
@@ -84,12 +85,11 @@ def main(args: Args) -> None:
         raise SystemExit(f"disc_probe: {args.run_dir}: its replay holds no finished episode")
     enc, head = L.encoder(lcfg), L._head(lcfg)
     has_disc = "disc" in params
-    disc = L._disc(lcfg) if has_disc else None
 
     @jax.jit
     def values(x):
         q = head.apply(params["q"], enc.apply(params["encoder"], x)).max(-1)
-        return q, (jax.nn.sigmoid(disc.apply(params["disc"], x)) if has_disc else q * 0)
+        return q, (L.potential(lcfg, params["disc"], x) if has_disc else jnp.zeros_like(q))
 
     def over(frames):
         out = [values(frames[i:i + 256]) for i in range(0, len(frames), 256)]

@@ -473,6 +473,12 @@ def _disc(cfg: LearnerConfig) -> Discriminator:
     return Discriminator(cfg.hidden, block=cfg.backend.update_block)
 
 
+def potential(cfg: LearnerConfig, disc_params, obs: jax.Array) -> jax.Array:
+    """Φ(s) = D(s) f32[B] of frames u8[B, h, w, 1] under ``disc_params`` (``shaping="disc"``;
+    the update reads the target network's, probes any)."""
+    return jax.nn.sigmoid(_disc(cfg).apply(disc_params, obs))
+
+
 def _disc_shaping(params, state: TrainState, batch: Batch, memory: Memory,
                   cfg: LearnerConfig):
     """``shaping="disc"``: the shaping term f32[B] (``losses.potential_shaping``, Φ = D of
@@ -490,8 +496,7 @@ def _disc_shaping(params, state: TrainState, batch: Batch, memory: Memory,
     s_e = memory.frames[draw_expert_pairs(key, memory, batch.obs.shape[0])[:, 0]]
     logit_e, logit_a = disc.apply(params["disc"], s_e), disc.apply(params["disc"], batch.obs)
     tp = state.target_params["disc"]
-    pot_t = jax.nn.sigmoid(disc.apply(tp, batch.obs))
-    pot_tpn = jax.nn.sigmoid(disc.apply(tp, batch.obs_tpn))
+    pot_t, pot_tpn = potential(cfg, tp, batch.obs), potential(cfg, tp, batch.obs_tpn)
     shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
         pot_t, pot_tpn, batch.terminated, batch.truncated, state.hparams["gamma"])
     return shaping, dict(disc_loss=losses.discriminator_loss(logit_e, logit_a),

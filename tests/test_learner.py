@@ -640,8 +640,7 @@ def test_shaping_gradient_routing_and_target(memory):
     assert _leaves_zero(td["disc"]) and not _leaves_zero(td["encoder"])
     _, m = jax.jit(loss)(state.params, state, batch, memory)
     _, m_plain = jax.jit(learner.make_loss(plain_cfg))(plain.params, plain, batch, None)
-    d = learner._disc(DISC)
-    pot = [jax.nn.sigmoid(d.apply(state.target_params["disc"], o)) for o in
+    pot = [learner.potential(DISC, state.target_params["disc"], o) for o in
            (batch.obs, batch.obs_tpn)]
     shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
         *pot, batch.terminated, batch.truncated, DISC.gamma)
@@ -674,9 +673,9 @@ def test_learning_check_the_discriminator_tells_the_experts_frames_and_shapes_to
         state, metrics = update(state, Batch(obs, np.zeros(B, np.int32), obs, zeros, zeros,
                                              zeros, zeros, dark()), mem)
     assert float(metrics["disc_expert"]) > 0.9 and float(metrics["disc_agent"]) < 0.1
-    d, tp = learner._disc(DISC), state.target_params["disc"]
-    pot_dark = jax.nn.sigmoid(d.apply(tp, dark()))
-    pot_bright = jax.nn.sigmoid(d.apply(tp, bright[:B]))
+    tp = state.target_params["disc"]
+    pot_dark = learner.potential(DISC, tp, dark())
+    pot_bright = learner.potential(DISC, tp, bright[:B])
     shape = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))
     up = shape(pot_dark, pot_bright, zeros, zeros, DISC.gamma)
     down = shape(pot_bright, pot_dark, zeros, zeros, DISC.gamma)
