@@ -123,6 +123,14 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                          "for another action (none at ½ or more under a "
                                          "cloning head on φ): defend_center's expert turns "
                                          "towards monsters off the screen"),
+    "beyond-idm3-balanced-td-ln-disc": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
+                                                       "imitation_scale": "td",
+                                                       "phi_norm": "layer",
+                                                       "shaping": "disc"},
+                                        "as beyond-idm3-balanced-td-ln, and beyond-disc's "
+                                        "shaping: the imitation that makes basic faster and "
+                                        "the shaping that leads defend_center's screening, "
+                                        "together"),
     "beyond-disc": ("beyond-disc", {},
                     "dqn with potential-based shaping, Φ = D(s) of a discriminator of the "
                     "expert's frames from the agent's: the expert's states by what they "
@@ -141,10 +149,11 @@ SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
 one successor is chosen") to the screening units."""
 CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
-               "beyond-disc")
+               "beyond-disc", "beyond-idm3-balanced-td-ln-disc")
 """Configurations designed after the confirmation stage began (docs/method.md, "When the
 decay arm earns its own confirmation", "The gated arm, and when it earns its
-confirmation" and "The discriminator arm, and when it earns its confirmation"): screened
+confirmation", "The discriminator arm, and when it earns its confirmation" and "The
+successor with the discriminator's shaping"): screened
 like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
 beats the successor's."""
 SCHEDULE = dict(epochs=30)

@@ -94,6 +94,10 @@ HYPOTHESES = (
      "beyond-idm3-balanced-td-ln-gated", "beyond-idm3-balanced-td-ln", +1),
     ("B18 potential-based shaping by a discriminator of the expert's states (Φ = D(s)) "
      "makes dqn faster", "beyond-disc", "dqn", +1),
+    ("B19 B11's successor with B18's shaping is faster than dqn",
+     "beyond-idm3-balanced-td-ln-disc", "dqn", +1),
+    ("B20 ... and faster than B11's successor without it", "beyond-idm3-balanced-td-ln-disc",
+     "beyond-idm3-balanced-td-ln", +1),
 )
 
 SUCCESSOR_STAGE = "screen"

@@ -655,6 +655,42 @@ def test_shaping_gradient_routing_and_target(memory):
         learner.make_loss(dataclasses.replace(CFG, shaping="disc"))
 
 
+def test_shaping_and_imitation_compose(memory):
+    """shaping="disc" with imitation="idm" (the study's -td-ln-disc arm): both networks
+    are there, each trained by its own loss alone; the target is the imitation arm's plus
+    the shaping, and the loss is the two arms' terms summed."""
+    cfg = dataclasses.replace(IDM, shaping="disc", imitation_scale="td")
+    state = init(jax.random.key(25), cfg, SHAPE)
+    assert set(state.params) == {"encoder", "q", "idm", "disc"}
+    alone = init(jax.random.key(25), dataclasses.replace(cfg, shaping="none"), SHAPE)
+    chex.assert_trees_all_equal({k: state.params[k] for k in alone.params}, alone.params)
+    loss = learner.make_loss(cfg)
+    batch = make_batch(np.random.default_rng(25))
+
+    def grad_of(params, term):
+        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
+    disc, idm = jax.jit(lambda p: [grad_of(p, t) for t in ("disc_loss", "idm_loss")])(
+        state.params)
+    assert not _leaves_zero(disc["disc"]) and not _leaves_zero(idm["idm"])
+    assert all(_leaves_zero(disc[k]) for k in ("encoder", "q", "idm"))
+    assert all(_leaves_zero(idm[k]) for k in ("encoder", "q", "disc"))
+    total, m = jax.jit(loss)(state.params, state, batch, memory)
+    _, m_alone = jax.jit(learner.make_loss(dataclasses.replace(cfg, shaping="none")))(
+        alone.params, alone, batch, memory)
+    pot = [learner.potential(cfg, state.target_params["disc"], o) for o in
+           (batch.obs, batch.obs_tpn)]
+    shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
+        *pot, batch.terminated, batch.truncated, cfg.gamma)
+    np.testing.assert_allclose(float(m["target_mean"]), float(m_alone["target_mean"])
+                               + cfg.shaping_weight * float(jnp.mean(shaping)), rtol=1e-5)
+    assert float(m["disc_loss"]) > 0 and float(m["idm_loss"]) > 0
+    np.testing.assert_allclose(float(total), float(
+        m["td_loss"] + m["disc_loss"] + m["idm_loss"]
+        + cfg.imitation_weight * m["imitation_scale"] * m["margin_loss"]), rtol=1e-5)
+    new, metrics = jax.jit(learner.make_update(cfg))(state, batch, memory)
+    chex.assert_tree_all_finite((new.params, metrics))
+
+
 def test_learning_check_the_discriminator_tells_the_experts_frames_and_shapes_towards_them():
     """Expert frames are bright, the agent's dark: D comes to tell them apart, and a step
     from a dark frame into a bright one earns a positive shaping term, the reverse a

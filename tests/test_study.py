@@ -226,6 +226,8 @@ def test_every_arm_resolves_to_its_own_choices():
     assert (full.imitation_scale, full.phi_norm, full.idm_frames) == ("fixed", "layer", 3)
     assert (cfgs["beyond-disc"].agent, cfgs["beyond-disc"].shaping) == ("beyond-disc", "disc")
     assert cfgs["beyond-disc"].phi_norm == "none" and cfgs["dqn"].shaping == "none"
+    assert cfgs["beyond-idm3-balanced-td-ln-disc"] == dataclasses.replace(
+        ln, shaping="disc", run_dir=cfgs["beyond-idm3-balanced-td-ln-disc"].run_dir)
     assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
