@@ -150,11 +150,11 @@ SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
 one successor is chosen") to the screening units."""
 CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
-               "beyond-disc", "beyond-idm3-balanced-td-ln-disc")
+               "beyond-disc", "beyond-idm3-balanced-td-ln-disc", "ours-beta0.05")
 """Configurations designed after the confirmation stage began (docs/method.md, "When the
 decay arm earns its own confirmation", "The gated arm, and when it earns its
-confirmation", "The discriminator arm, and when it earns its confirmation" and "The
-successor with the discriminator's shaping"): screened
+confirmation", "The discriminator arm, and when it earns its confirmation", "The
+successor with the discriminator's shaping" and "The paper's `ours` on defend_center"): screened
 like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
 beats the successor's."""
 SCHEDULE = dict(epochs=30)
