@@ -151,7 +151,8 @@ tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, 
 one successor is chosen") to the screening units."""
 CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
                "beyond-disc", "beyond-idm3-balanced-td-ln-disc", "ours-beta0.05")
-"""Configurations designed after the confirmation stage began (docs/method.md, "When the
+"""Configurations designed after the confirmation stage began, and one screening arm made
+a challenger by its first units (`ours-beta0.05`) (docs/method.md, "When the
 decay arm earns its own confirmation", "The gated arm, and when it earns its
 confirmation", "The discriminator arm, and when it earns its confirmation", "The
 successor with the discriminator's shaping" and "The paper's `ours` on defend_center"): screened
