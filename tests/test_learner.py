@@ -69,14 +69,28 @@ def _leaves_zero(tree) -> bool:
     return all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(tree))
 
 
+def _term_grads(loss, state, batch, memory, *terms):
+    """The gradient of each logged loss term (``loss``'s metrics) in ``state.params``."""
+    def grad_of(params, term):
+        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
+    return jax.jit(lambda p: [grad_of(p, t) for t in terms])(state.params)
+
+
+def _shaping(cfg, state, batch):
+    """The shaping term f32[B] the update should add: γ^m Φ(s_{t+m}) − Φ(s_t) under the
+    target discriminator."""
+    pot = [learner.potential(cfg, state.target_params["disc"], o) for o in
+           (batch.obs, batch.obs_tpn)]
+    return jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
+        *pot, batch.terminated, batch.truncated, cfg.gamma)
+
+
 def test_gradient_routing(memory):
     state = init(jax.random.key(1), CFG, SHAPE)
     loss = learner.make_loss(CFG)
     batch = make_batch(np.random.default_rng(1))
 
-    def grad_of(params, term):
-        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
-    td, tpg = jax.jit(lambda p: (grad_of(p, "td_loss"), grad_of(p, "tpg_loss")))(state.params)
+    td, tpg = _term_grads(loss, state, batch, memory, "td_loss", "tpg_loss")
     assert _leaves_zero(td["extractor"]), "TD loss must not train W^k, W^v"
     assert not _leaves_zero(td["encoder"]) and not _leaves_zero(td["q"])
     assert _leaves_zero(tpg["encoder"]) and _leaves_zero(tpg["q"]), "TPG trains W^k, W^v only"
@@ -395,10 +409,8 @@ def test_imitation_gradient_routing_and_metrics(memory, margin_encoder):
     loss = learner.make_loss(cfg)
     batch = make_batch(np.random.default_rng(21))
 
-    def grad_of(params, term):
-        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
-    idm, margin, td = jax.jit(lambda p: [grad_of(p, t) for t in
-                                         ("idm_loss", "margin_loss", "td_loss")])(state.params)
+    idm, margin, td = _term_grads(loss, state, batch, memory,
+                                  "idm_loss", "margin_loss", "td_loss")
     assert _leaves_zero(idm["q"]) and _leaves_zero(idm["encoder"])
     assert not _leaves_zero(idm["idm"])
     assert _leaves_zero(margin["idm"]), "the labels must carry no gradient"
@@ -631,19 +643,13 @@ def test_shaping_gradient_routing_and_target(memory):
     loss = learner.make_loss(DISC)
     batch = make_batch(np.random.default_rng(23))
 
-    def grad_of(params, term):
-        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
-    disc, td = jax.jit(lambda p: [grad_of(p, t) for t in ("disc_loss", "td_loss")])(
-        state.params)
+    disc, td = _term_grads(loss, state, batch, memory, "disc_loss", "td_loss")
     assert _leaves_zero(disc["encoder"]) and _leaves_zero(disc["q"])
     assert not _leaves_zero(disc["disc"])
     assert _leaves_zero(td["disc"]) and not _leaves_zero(td["encoder"])
     _, m = jax.jit(loss)(state.params, state, batch, memory)
     _, m_plain = jax.jit(learner.make_loss(plain_cfg))(plain.params, plain, batch, None)
-    pot = [learner.potential(DISC, state.target_params["disc"], o) for o in
-           (batch.obs, batch.obs_tpn)]
-    shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
-        *pot, batch.terminated, batch.truncated, DISC.gamma)
+    shaping = _shaping(DISC, state, batch)
     np.testing.assert_allclose(float(m["target_mean"]), float(m_plain["target_mean"])
                                + DISC.shaping_weight * float(jnp.mean(shaping)), rtol=1e-5)
     assert float(m_plain["disc_loss"]) == 0.0
@@ -667,20 +673,14 @@ def test_shaping_and_imitation_compose(memory):
     loss = learner.make_loss(cfg)
     batch = make_batch(np.random.default_rng(25))
 
-    def grad_of(params, term):
-        return jax.grad(lambda p: loss(p, state, batch, memory)[1][term])(params)
-    disc, idm = jax.jit(lambda p: [grad_of(p, t) for t in ("disc_loss", "idm_loss")])(
-        state.params)
+    disc, idm = _term_grads(loss, state, batch, memory, "disc_loss", "idm_loss")
     assert not _leaves_zero(disc["disc"]) and not _leaves_zero(idm["idm"])
     assert all(_leaves_zero(disc[k]) for k in ("encoder", "q", "idm"))
     assert all(_leaves_zero(idm[k]) for k in ("encoder", "q", "disc"))
     total, m = jax.jit(loss)(state.params, state, batch, memory)
     _, m_alone = jax.jit(learner.make_loss(dataclasses.replace(cfg, shaping="none")))(
         alone.params, alone, batch, memory)
-    pot = [learner.potential(cfg, state.target_params["disc"], o) for o in
-           (batch.obs, batch.obs_tpn)]
-    shaping = jax.vmap(losses.potential_shaping, (0, 0, 0, 0, None))(
-        *pot, batch.terminated, batch.truncated, cfg.gamma)
+    shaping = _shaping(cfg, state, batch)
     np.testing.assert_allclose(float(m["target_mean"]), float(m_alone["target_mean"])
                                + cfg.shaping_weight * float(jnp.mean(shaping)), rtol=1e-5)
     assert float(m["disc_loss"]) > 0 and float(m["idm_loss"]) > 0
