@@ -60,7 +60,7 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                          "TPG on the window's task rewards, no guidance-trained bootstrap"),
     "ours-beta0.05": ("ours", {"beta": 0.05}, "a 10× smaller guidance weight"),
     "ours-refresh20": ("ours", {"memory_refresh": 20}, "the memory re-encoded every 20 updates"),
-    # Beyond the paper: where the diagnostics point (docs/method.md, "The study").
+    # Beyond the paper: where the diagnostics point (docs/method.md, "Method choices").
     "beyond-pixels": ("ours", {"similarity": "pixels"},
                       "beyond the paper: the top-k by the closest expert frames (fixed "
                       "principal components), not by the learned keys"),
