@@ -51,6 +51,9 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "lfd": ("lfd", {}, "the paper's other baseline: DQN with the expert's states (Table 1)"),
     "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
     "ours-half-data": ("ours-half-data", {}, "half of the expert's pairs (Table 1)"),
+    "ours-beta0.05-half-data": ("ours-half-data", {"beta": 0.05},
+                                "half of the expert's pairs at β 0.05 (Table 1, if "
+                                "`ours-beta0.05` fills the table)"),
     "ours-frozen": ("ours", {"tpg_weight": 0.0}, "the extractor never trains (TPG off)"),
     "ours-const-g": ("ours", {"subgoal": "constant", "beta": 0.0},
                      "g = 1/√V, β = 0: the factorized head alone (should match dqn)"),
@@ -143,8 +146,16 @@ TASKS = ("basic", "defend_center")
 """The study's tasks: its hypotheses are tested on both. The paper's tables take the
 confirmation stage's units of any of the five tasks (`sgrl.tasks.TASK_NAMES`)."""
 TABLE_ARMS = ("dqn", "lfd", "ours", "ours-no-guidance", "ours-half-data")
-"""The paper's rows of Table 1 in the report, in this order; the successor that
-``SUCCESSOR_CANDIDATES``' rule chooses follows them."""
+"""The paper's rows of Table 1 in the report, in this order (`ours` and `ours-half-data`
+stand for the chosen ``PAPER_CANDIDATES`` arm and its ``HALF_DATA`` arm); the successor
+that ``SUCCESSOR_CANDIDATES``' rule chooses follows them."""
+PAPER_CANDIDATES = ("ours", "ours-beta0.05")
+"""The paper's agent at the two values of β the study ran (the paper leaves β unstated);
+the one whose smaller screening t against `dqn` is larger fills the paper's rows of the
+tables (`ours` until both can be judged; docs/method.md, "Which `ours` fills the
+five-task table")."""
+HALF_DATA = {"ours": "ours-half-data", "ours-beta0.05": "ours-beta0.05-half-data"}
+"""Table 1's half-data row for each of ``PAPER_CANDIDATES``: the same β."""
 SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 """The configurations beyond the paper one of which the confirmation stage trains on both
 tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the

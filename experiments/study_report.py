@@ -21,6 +21,8 @@ The paper's tables come from the confirmation stage, on whichever of the five ta
 units there: Table 1 (each seed's best model over its test episodes; the self-taught
 policy of `ours`), Table 2 (`ours` with 100/50/10% of its memory at test time) and the
 learning speed (AUC) of every arm against `dqn`, each with the paper's numbers beside.
+`ours` there is whichever of ``PAPER_CANDIDATES`` (β 0.5 or 0.05) the successor's rule
+picks from the screening (``successor``).
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ from experiments.report import ANCHORS, PAPER_TABLE1, PAPER_TABLE2, digits_of, i
 from experiments.study_grid import (
     ARMS,
     CHALLENGERS,
+    HALF_DATA,
+    PAPER_CANDIDATES,
     STAGES,
     SUCCESSOR_CANDIDATES,
     TABLE_ARMS,
@@ -103,31 +107,44 @@ HYPOTHESES = (
 SUCCESSOR_STAGE = "screen"
 
 
-def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
-    """The rule, fixed before its data: for each candidate, Welch's t of its screening AUCs
-    against ``dqn``'s on each of ``TASKS``; the successor is the candidate whose smaller t
-    is the larger ("chosen" None until every candidate has ≥ 2 seeds on every task). Each
-    of ``CHALLENGERS`` is "promoted" (to a confirmation on seeds 20–29) if its smaller t
-    is larger than the successor's."""
+def _judged(by: dict[tuple[str, str, str], list[dict]], arms) -> dict[str, dict]:
+    """Per arm: Welch's t of its screening AUCs against ``dqn``'s on each of ``TASKS``, its
+    n there, and the smaller t ("worst"; NaN until it has ≥ 2 seeds on every task)."""
     def aucs(task, arm):
         return [u["auc"] for u in by.get((SUCCESSOR_STAGE, task, arm), [])]
 
-    def judged(arms):
-        out = {}
-        for arm in arms:
-            ts = {t: stats.welch_t(aucs(t, arm), aucs(t, "dqn")) for t in TASKS}
-            out[arm] = dict(welch_t=ts, n={t: len(aucs(t, arm)) for t in TASKS},
-                            worst=min(ts.values()))
-        return out
+    out = {}
+    for arm in arms:
+        ts = {t: stats.welch_t(aucs(t, arm), aucs(t, "dqn")) for t in TASKS}
+        out[arm] = dict(welch_t=ts, n={t: len(aucs(t, arm)) for t in TASKS},
+                        worst=min(ts.values()))
+    return out
 
-    worst, challengers = judged(SUCCESSOR_CANDIDATES), judged(CHALLENGERS)
-    ready = all(np.isfinite(v["worst"]) for v in worst.values())
-    chosen = max(worst, key=lambda a: worst[a]["worst"]) if ready else None
+
+def _pick(judged: dict[str, dict]) -> str | None:
+    """The arm whose smaller t is the larger; None until every arm has one."""
+    if not all(np.isfinite(v["worst"]) for v in judged.values()):
+        return None
+    return max(judged, key=lambda a: judged[a]["worst"])
+
+
+def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
+    """The rule, fixed before its data: the successor is the one of
+    ``SUCCESSOR_CANDIDATES`` whose smaller screening t against ``dqn`` is the larger
+    ("chosen" None until every candidate has ≥ 2 seeds on every task). Each of
+    ``CHALLENGERS`` is "promoted" (to a confirmation on seeds 20–29) if its smaller t is
+    larger than the successor's. The same rule over ``PAPER_CANDIDATES`` picks the arm
+    that fills the paper's rows of the tables ("paper": `ours` until it can pick)."""
+    worst, challengers = _judged(by, SUCCESSOR_CANDIDATES), _judged(by, CHALLENGERS)
+    chosen = _pick(worst)
     for c in challengers.values():  # None until it, and the successor, can be judged
         c["promoted"] = (bool(c["worst"] > worst[chosen]["worst"])
                          if chosen and np.isfinite(c["worst"]) else None)
+    paper = _judged(by, PAPER_CANDIDATES)
     return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen,
-            "challengers": challengers}
+            "challengers": challengers,
+            "paper": dict(candidates=paper, chosen=_pick(paper) or PAPER_CANDIDATES[0],
+                          judged=_pick(paper) is not None)}
 
 
 def stage_of(seed: int) -> str:
@@ -209,11 +226,13 @@ def _entry(us: list[dict], value) -> dict[str, Any] | None:
 
 
 def paper_tables(by: dict[tuple[str, str, str], list[dict]],
-                 successor: str | None = None) -> dict[str, Any]:
-    """Table 1 (best model of `TABLE_ARMS` and of `successor`; `ours`' self-taught policy),
-    Table 2 (`ours` with part of its memory) and the learning speed against `dqn`, from
-    `TABLE_STAGE`'s units."""
+                 successor: str | None = None, paper: str = "ours") -> dict[str, Any]:
+    """Table 1 (best model of `TABLE_ARMS` and of `successor`; the self-taught policy),
+    Table 2 (part of the memory at test time) and the learning speed against `dqn`, from
+    `TABLE_STAGE`'s units. `paper` (one of ``PAPER_CANDIDATES``) stands in for `ours`,
+    and its ``HALF_DATA`` arm for `ours-half-data`."""
     stage = TABLE_STAGE
+    stand_in = {"ours": paper, "ours-half-data": HALF_DATA[paper]}
     tasks = [t for t in TASK_NAMES if any(k[:2] == (stage, t) for k in by)]
 
     def rows(named_values):
@@ -224,20 +243,20 @@ def paper_tables(by: dict[tuple[str, str, str], list[dict]],
                 out[name] = {t: c for t, c in cells_.items() if c}
         return out
 
-    table1 = rows([(a, a, lambda u: u.get("best"))
-                   for a in TABLE_ARMS + ((successor,) if successor else ())]
-                  + [("ours, self-taught μ (no memory)", "ours", lambda u: u.get("selfteach"))])
-    table2 = rows([(f"ours, {float(k):.0%} of memory", "ours",
+    self_taught = (f"{paper}, self-taught μ (no memory)", paper, lambda u: u.get("selfteach"))
+    table1 = rows([(stand_in.get(a, a), stand_in.get(a, a), lambda u: u.get("best"))
+                   for a in TABLE_ARMS + ((successor,) if successor else ())] + [self_taught])
+    table2 = rows([(f"{paper}, {float(k):.0%} of memory", paper,
                     lambda u, k=k: u.get("dropout", {}).get(k)) for k in ("1.0", "0.5", "0.1")]
-                  + [("ours, self-taught μ (no memory)", "ours", lambda u: u.get("selfteach"))])
+                  + [self_taught])
     speed = {}
     for arm in ARMS:
         for t in tasks:
             if arm != "dqn" and (stage, t, arm) in by and (stage, t, "dqn") in by:
                 speed.setdefault(arm, {})[t] = compare(by[(stage, t, arm)],
                                                        by[(stage, t, "dqn")])["auc"]
-    return {"stage": stage, "tasks": tasks, "table1": table1, "table2": table2,
-            "speed_vs_dqn": speed}
+    return {"stage": stage, "tasks": tasks, "paper_arm": paper, "table1": table1,
+            "table2": table2, "speed_vs_dqn": speed}
 
 
 def build(results: Path) -> dict[str, Any]:
@@ -269,8 +288,9 @@ def build(results: Path) -> dict[str, Any]:
             verdicts.append(dict(stage=stage, hypothesis=text, arm=arm, against=base,
                                  verdict=verdict, auc=per_task))
     chosen = successor(by)
+    tables = paper_tables(by, chosen["chosen"], chosen["paper"]["chosen"])
     return {"units": units, "table": table, "verdicts": verdicts, "successor": chosen,
-            "coverage": coverage(by), "tables": paper_tables(by, chosen["chosen"]),
+            "coverage": coverage(by), "tables": tables,
             "behaviour": behaviour(by, chosen["chosen"])}
 
 
@@ -457,7 +477,15 @@ def successor_markdown(s: dict[str, Any]) -> list[str]:
                False: "not promoted (its smaller t is not larger than the successor's)",
                None: "not yet judged (fewer than 2 seeds on a task)"}
     out += [f"Challenger `{arm}`: {verdict[c['promoted']]}." for arm, c in challengers.items()]
-    return out + ([""] if challengers else [])
+    out += [""] if challengers else []
+    paper = s.get("paper")
+    if paper:
+        out += ["The paper's rows of the tables, by the same rule over "
+                + ", ".join(f"`{a}` (smaller t {_num(c['worst'], '+.2f')})"
+                            for a, c in paper["candidates"].items())
+                + f": `{paper['chosen']}`"
+                + ("." if paper["judged"] else " until each has 2 seeds on both tasks."), ""]
+    return out
 
 
 def _cell(e: dict | None, task: str) -> str:
@@ -489,7 +517,7 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
            "step) are beside for scale, not as a like-for-like comparison.", "",
            "### Table 1: best-model score", "", *head, *body(t["table1"]),
            *(paper(a, PAPER_TABLE1[a]) for a in PAPER_TABLE1), "",
-           "### Table 2: `ours` with part of its memory at test time", "", *head,
+           f"### Table 2: `{t['paper_arm']}` with part of its memory at test time", "", *head,
            *body(t["table2"]),
            *(paper(f"ours, {float(k):.0%} of memory", v) for k, v in PAPER_TABLE2.items()), "",
            "### Learning speed: AUC − `dqn` [Welch 95%], Welch p, permutation p (n arm/dqn)", "",

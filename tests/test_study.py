@@ -167,6 +167,35 @@ def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
     assert study_report.build(tmp_path)["successor"]["chosen"] is None
 
 
+def test_the_paper_rows_take_the_beta_whose_worse_task_is_better(tmp_path):
+    beta05, beta005 = study_report.PAPER_CANDIDATES
+    aucs = {"dqn": ([0.0, 1.0, 2.0], [0.0, 1.0, 2.0]),
+            beta05: ([-9.0, -8.0, -6.0], [-1.0, 0.0, 1.0]),  # behind on basic
+            beta005: ([-2.0, -1.0, 0.0], [1.0, 2.0, 4.0])}  # behind by less
+    for arm, per_task in aucs.items():
+        for task, values in zip(study.TASKS, per_task, strict=True):
+            for seed, v in enumerate(values[:2] if arm == beta005 else values):
+                _write_unit(tmp_path, task, arm, seed, [v] * 4)
+    for arm, best in ((beta05, 3.0), (beta005, 5.0), (study_report.HALF_DATA[beta005], 4.0)):
+        _write_unit(tmp_path, study.TASKS[0], arm, 10, [0.0] * 4, best=best)
+    report = study_report.build(tmp_path)
+    paper = report["successor"]["paper"]
+    assert paper["judged"] and paper["chosen"] == beta005  # 2 seeds a task are enough
+    table1 = report["tables"]["table1"]
+    assert table1[beta005][study.TASKS[0]]["mean"] == 5.0 and beta05 not in table1
+    assert table1[study_report.HALF_DATA[beta005]][study.TASKS[0]]["mean"] == 4.0
+    text = study_report.markdown(report)
+    assert f"over `{beta05}` (smaller t " in text and f": `{beta005}`." in text
+    # Until both can be judged, the rows are DESIGN.md's `ours` (β 0.5).
+    for task in study.TASKS:
+        for seed in (1, 2):
+            shutil.rmtree(tmp_path / task / beta005 / f"seed{seed}", ignore_errors=True)
+    report = study_report.build(tmp_path)
+    assert not report["successor"]["paper"]["judged"]
+    assert report["tables"]["table1"][beta05][study.TASKS[0]]["mean"] == 3.0
+    assert "until each has 2 seeds on both tasks" in study_report.markdown(report)
+
+
 def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(tmp_path):
     td, ln = study_report.SUCCESSOR_CANDIDATES
     for arm, v in (("dqn", 0.0), (td, 1.0), (ln, 2.0)):  # screening: ln is chosen
