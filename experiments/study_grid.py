@@ -37,7 +37,8 @@ Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `uni
 8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
 15.7–17.3 min for `ours` on basic; `beyond-disc` took 29–32 min on defend_center and on
 basic beside another `beyond-disc` unit, and `beyond-idm3-balanced-td-ln-disc` 42–43 min
-beside another of its own.
+beside another of its own and 31 min beside `ours-beta0.05` on basic, which took 16 min
+there (29.5 min on defend_center).
 """
 
 from __future__ import annotations
