@@ -33,6 +33,18 @@ tasks, one task per core:
       make study STAGE=confirm ARGS="--tasks basic --arms dqn,beyond-idm3-balanced-td-ln"
     taskset -c 1 env ... ARGS="--tasks defend_center --arms dqn,beyond-idm3-balanced-td-ln"
 
+**The five-task table** (``TABLE_ARMS``; the report's "The paper's tables") takes the
+confirmation stage's units, seeds 10–14 of every task (10–19 of basic and defend_center
+for `dqn` and the successor): `dqn`, the successor and the paper's agent on all five,
+`lfd`, `ours-no-guidance` and the half-data arm on basic and defend_center. The paper's
+agent is the ``PAPER_CANDIDATES`` arm the rule chose (`ours-beta0.05`, with
+`ours-beta0.05-half-data`), e.g.
+
+    taskset -c 0 env ... make study STAGE=confirm \
+      ARGS="--tasks all --arms ours-beta0.05 --seeds 10,11,12,13,14"
+    taskset -c 1 env ... make study STAGE=confirm ARGS="--tasks basic,defend_center \
+      --arms ours-no-guidance,ours-beta0.05-half-data --seeds 10,11,12,13,14"
+
 Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `unit.json`)
 8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
 15.7–17.3 min for `ours` on basic; `beyond-disc` took 29–32 min on defend_center and on
