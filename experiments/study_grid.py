@@ -1,4 +1,4 @@
-"""The study's grid: its arms, stages, tasks and schedule (`make study` runs it,
+r"""The study's grid: its arms, stages, tasks and schedule (`make study` runs it,
 `experiments.study_report` reads it).
 
 **Stages.** Screening trains every arm on seeds 0–2; confirmation trains the arms that

@@ -141,10 +141,11 @@ def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
         c["promoted"] = (bool(c["worst"] > worst[chosen]["worst"])
                          if chosen and np.isfinite(c["worst"]) else None)
     paper = _judged(by, PAPER_CANDIDATES)
+    paper_arm = _pick(paper)
     return {"stage": SUCCESSOR_STAGE, "candidates": worst, "chosen": chosen,
             "challengers": challengers,
-            "paper": dict(candidates=paper, chosen=_pick(paper) or PAPER_CANDIDATES[0],
-                          judged=_pick(paper) is not None)}
+            "paper": dict(candidates=paper, chosen=paper_arm or PAPER_CANDIDATES[0],
+                          judged=paper_arm is not None)}
 
 
 def stage_of(seed: int) -> str:
@@ -478,14 +479,12 @@ def successor_markdown(s: dict[str, Any]) -> list[str]:
                None: "not yet judged (fewer than 2 seeds on a task)"}
     out += [f"Challenger `{arm}`: {verdict[c['promoted']]}." for arm, c in challengers.items()]
     out += [""] if challengers else []
-    paper = s.get("paper")
-    if paper:
-        out += ["The paper's rows of the tables, by the same rule over "
-                + ", ".join(f"`{a}` (smaller t {_num(c['worst'], '+.2f')})"
-                            for a, c in paper["candidates"].items())
-                + f": `{paper['chosen']}`"
-                + ("." if paper["judged"] else " until each has 2 seeds on both tasks."), ""]
-    return out
+    paper = s["paper"]
+    return out + ["The paper's rows of the tables, by the same rule over "
+                  + ", ".join(f"`{a}` (smaller t {_num(c['worst'], '+.2f')})"
+                              for a, c in paper["candidates"].items())
+                  + f": `{paper['chosen']}`"
+                  + ("." if paper["judged"] else " until each has 2 seeds on both tasks."), ""]
 
 
 def _cell(e: dict | None, task: str) -> str:

@@ -187,9 +187,8 @@ def test_the_paper_rows_take_the_beta_whose_worse_task_is_better(tmp_path):
     text = study_report.markdown(report)
     assert f"over `{beta05}` (smaller t " in text and f": `{beta005}`." in text
     # Until both can be judged, the rows are DESIGN.md's `ours` (β 0.5).
-    for task in study.TASKS:
-        for seed in (1, 2):
-            shutil.rmtree(tmp_path / task / beta005 / f"seed{seed}", ignore_errors=True)
+    for task in study.TASKS:  # it ran seeds 0 and 1
+        shutil.rmtree(tmp_path / task / beta005 / "seed1")
     report = study_report.build(tmp_path)
     assert not report["successor"]["paper"]["judged"]
     assert report["tables"]["table1"][beta05][study.TASKS[0]]["mean"] == 3.0
