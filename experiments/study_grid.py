@@ -182,5 +182,10 @@ confirmation", "The discriminator arm, and when it earns its confirmation", "The
 successor with the discriminator's shaping" and "The paper's `ours` on defend_center"): screened
 like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
 beats the successor's."""
+SINGLE_TASK_TESTS = (("ours-beta0.05", "defend_center"),)
+"""(arm, task) pairs tested against `dqn` on that one task's confirmation seeds 10–19
+(n = 10/10), without the two-task requirement (docs/method.md, "The paper's method on
+defend_center alone"): faster or slower only where Welch's and the permutation p are both
+below 0.05 at the full n; ``experiments.study_report.single_task`` applies it."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

@@ -40,6 +40,7 @@ from experiments.study_grid import (
     CHALLENGERS,
     HALF_DATA,
     PAPER_CANDIDATES,
+    SINGLE_TASK_TESTS,
     STAGES,
     SUCCESSOR_CANDIDATES,
     TABLE_ARMS,
@@ -146,6 +147,27 @@ def successor(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
             "challengers": challengers,
             "paper": dict(candidates=paper, chosen=paper_arm or PAPER_CANDIDATES[0],
                           judged=paper_arm is not None)}
+
+
+SINGLE_TASK_STAGE = "confirm"
+
+
+def single_task(by: dict[tuple[str, str, str], list[dict]]) -> list[dict[str, Any]]:
+    """``SINGLE_TASK_TESTS``' rule, fixed before its data: per (arm, task), the AUC test
+    against `dqn` on the confirmation seeds, and "faster", "slower" or "not told apart"
+    once both have every seed of the stage ("pending" until then)."""
+    full = len(STAGES[SINGLE_TASK_STAGE])
+    out = []
+    for arm, task in SINGLE_TASK_TESTS:
+        a = [u["auc"] for u in by.get((SINGLE_TASK_STAGE, task, arm), [])]
+        b = [u["auc"] for u in by.get((SINGLE_TASK_STAGE, task, "dqn"), [])]
+        d = stats.difference(a, b) if a and b else None
+        verdict = ("pending" if min(len(a), len(b)) < full
+                   else "not told apart" if not stats.significant(d)
+                   else "faster" if d["diff"] > 0 else "slower")
+        out.append(dict(arm=arm, task=task, n_a=len(a), n_b=len(b), full=full, auc=d,
+                        verdict=verdict))
+    return out
 
 
 def stage_of(seed: int) -> str:
@@ -291,7 +313,7 @@ def build(results: Path) -> dict[str, Any]:
     chosen = successor(by)
     tables = paper_tables(by, chosen["chosen"], chosen["paper"]["chosen"])
     return {"units": units, "table": table, "verdicts": verdicts, "successor": chosen,
-            "coverage": coverage(by), "tables": tables,
+            "single_task": single_task(by), "coverage": coverage(by), "tables": tables,
             "behaviour": behaviour(by, chosen["chosen"])}
 
 
@@ -433,6 +455,7 @@ def markdown(report: dict[str, Any]) -> str:
                     "stage's 10 seeds answer its second half; its first needs a longer "
                     "schedule.", ""]
     return "\n".join(out + successor_markdown(report["successor"])
+                     + single_task_markdown(report["single_task"])
                      + tables_markdown(report["tables"])
                      + behaviour_markdown(report["behaviour"])) + "\n"
 
@@ -485,6 +508,19 @@ def successor_markdown(s: dict[str, Any]) -> list[str]:
                               for a, c in paper["candidates"].items())
                   + f": `{paper['chosen']}`"
                   + ("." if paper["judged"] else " until each has 2 seeds on both tasks."), ""]
+
+
+def single_task_markdown(tests: list[dict[str, Any]]) -> list[str]:
+    out = [f"## Single-task tests (stage `{SINGLE_TASK_STAGE}`, docs/method.md)", "",
+           "One arm against `dqn` on one task, without the two-task requirement; called "
+           "faster or slower only where both p < 0.05 with every seed of the stage.", ""]
+    for t in tests:
+        d = t["auc"]
+        test = f"{_fmt_test(d, t['task'])} (n {d['n_a']}/{d['n_b']})" if d else "—"
+        out.append(f"- `{t['arm']}` on {t['task']}: AUC − `dqn` {test}: **{t['verdict']}**"
+                   + (f" (n {t['n_a']}/{t['n_b']} of {t['full']}/{t['full']})."
+                      if t["verdict"] == "pending" else "."))
+    return out + [""]
 
 
 def _cell(e: dict | None, task: str) -> str:

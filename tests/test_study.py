@@ -195,6 +195,27 @@ def test_the_paper_rows_take_the_beta_whose_worse_task_is_better(tmp_path):
     assert "until each has 2 seeds on both tasks" in study_report.markdown(report)
 
 
+def test_a_single_task_test_waits_for_every_seed_then_needs_both_p(tmp_path):
+    (arm, task), = study_report.SINGLE_TASK_TESTS
+    seeds = list(study_report.STAGES["confirm"])
+    rng = np.random.default_rng(3)
+    for seed in seeds:
+        _write_unit(tmp_path, task, "dqn", seed, rng.normal(0, 1, 4))
+    for seed in seeds[:-1]:  # one seed short of the stage
+        _write_unit(tmp_path, task, arm, seed, rng.normal(5, 1, 4))
+    (t,) = study_report.build(tmp_path)["single_task"]
+    assert t["verdict"] == "pending" and (t["n_a"], t["n_b"]) == (len(seeds) - 1, len(seeds))
+    for shift, verdict in ((5.0, "faster"), (-5.0, "slower"), (0.0, "not told apart")):
+        shutil.rmtree(tmp_path / task / arm)
+        for seed in seeds:
+            _write_unit(tmp_path, task, arm, seed, rng.normal(shift, 1, 4))
+        report = study_report.build(tmp_path)
+        (t,) = report["single_task"]
+        assert t["verdict"] == verdict, (shift, t["auc"])
+        assert f"`{arm}` on {task}: AUC − `dqn` " in study_report.markdown(report)
+        assert f"**{verdict}**." in study_report.markdown(report)
+
+
 def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(tmp_path):
     td, ln = study_report.SUCCESSOR_CANDIDATES
     for arm, v in (("dqn", 0.0), (td, 1.0), (ln, 2.0)):  # screening: ln is chosen
