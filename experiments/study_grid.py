@@ -45,6 +45,9 @@ agent is the ``PAPER_CANDIDATES`` arm the rule chose (`ours-beta0.05`, with
     taskset -c 1 env ... make study STAGE=confirm ARGS="--tasks basic,defend_center \
       --arms ours-no-guidance,ours-beta0.05-half-data --seeds 10,11,12,13,14"
 
+``SINGLE_TASK_TESTS`` adds `ours-beta0.05`'s defend_center seeds 15–19
+(`--tasks defend_center --arms ours-beta0.05 --seeds 15,16,17,18,19`).
+
 Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `unit.json`)
 8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
 15.7–17.3 min for `ours` on basic; `beyond-disc` took 29–32 min on defend_center and on
