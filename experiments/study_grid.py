@@ -53,10 +53,11 @@ Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `uni
 15.7–17.3 min for `ours` on basic; `beyond-disc` took 29–32 min on defend_center and on
 basic beside another `beyond-disc` unit, and `beyond-idm3-balanced-td-ln-disc` 42–43 min
 beside another of its own and 31 min beside `ours-beta0.05` on basic, which took 16 min
-there (29.5 min on defend_center, 16.8–19.7 min on health). The same arm's update
-time doubles with what runs beside it: `ours`' defend_center units spent 530 and 546 s
-in updates (the sum of `update_time` in `metrics.jsonl`) for seeds 0 and 2, 1,087 s for
-seed 1, and `ours-task-return` 503–531 s there against `ours-beta0.05`'s 953–986 s.
+there (29.5–43.5 min on defend_center, 16.8–19.7 min on health). The same arm's update
+time varies up to 2 × from unit to unit, which plans should allow for: in updates (the
+sum of `update_time` in `metrics.jsonl`) `ours`' defend_center units spent 530 and 546 s
+for seeds 0 and 2 and 1,087 s for seed 1; `ours-beta0.05`'s, each beside another of its
+own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13.
 """
 
 from __future__ import annotations
