@@ -9,7 +9,8 @@ A **unit** is one (task, arm, seed): one seed trained alone, so a unit finishes 
 inside a working session and its small files can be committed as soon as it ends.
 It trains in `runs/study/<task>/<arm>/seed<k>` (checkpoints: a killed unit resumes
 there) and, once finished, its `config.json`, `metrics.jsonl` and `unit.json` (the
-commit it ran on, the expert file's SHA-256, its wall time) are copied to
+commit it ran on, the expert file's SHA-256, its wall time, and what the machine took of
+it: ``_host_times``) are copied to
 `results/study/<task>/<arm>/seed<k>/`, with the test-time evaluations of its best model
 that the paper's tables need (`experiments.paper.evaluate_one`: `eval_best.json`, and for
 `ours` `dropout.json` and `selfteach.json`; `--eval-episodes 0` skips them). `evaluate`
@@ -114,6 +115,28 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _cpu_ticks() -> tuple[int, int] | None:
+    """(steal, total) ticks of all CPUs since boot, from Linux's /proc/stat; None elsewhere."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def _host_times(start_ticks, start_cpu: float, wall_s: float) -> dict:
+    """What a unit's wall time was made of, for the unit-to-unit variance that
+    `study_grid` reports: this process's CPU seconds (its threads, not ViZDoom's engine
+    process) per wall second, and the share of the machine's CPU time that the hypervisor
+    gave to other guests (steal) while it ran; None where /proc/stat is not there."""
+    end = _cpu_ticks()
+    steal = None
+    if start_ticks and end and end[1] > start_ticks[1]:
+        steal = round((end[0] - start_ticks[0]) / (end[1] - start_ticks[1]), 4)
+    return {"cpu_per_wall": round((time.process_time() - start_cpu) / max(wall_s, 1e-9), 3),
+            "steal_frac": steal}
+
+
 def _copy(cfg: Config, arm: str, results: Path, names) -> Path:
     dest = unit_dir(results, cfg.task, arm, cfg.seed)
     dest.mkdir(parents=True, exist_ok=True)
@@ -127,14 +150,15 @@ def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100) -> 
     to `results`."""
     from sgrl.train import train
 
-    start = time.perf_counter()
+    start, start_cpu, start_ticks = time.perf_counter(), time.process_time(), _cpu_ticks()
     train(cfg)
     evaluated = evaluate_one(cfg, eval_episodes) if eval_episodes else []
     dest = _copy(cfg, arm, results, (*UNIT_FILES, *evaluated))
     expert = Path(cfg.expert)
     info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": _commit(),
             "expert": str(expert), "expert_sha256": _sha256(expert) if expert.exists() else None,
-            "wall_s_this_call": round(time.perf_counter() - start, 1)}
+            "wall_s_this_call": round(wall := time.perf_counter() - start, 1),
+            **_host_times(start_ticks, start_cpu, wall)}
     (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")  # last: marks it done
 
 

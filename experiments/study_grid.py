@@ -57,7 +57,10 @@ there (29.5–43.5 min on defend_center, 16.8–19.7 min on health). The same ar
 time varies up to 2 × from unit to unit, which plans should allow for: in updates (the
 sum of `update_time` in `metrics.jsonl`) `ours`' defend_center units spent 530 and 546 s
 for seeds 0 and 2 and 1,087 s for seed 1; `ours-beta0.05`'s, each beside another of its
-own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13.
+own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13. Each `unit.json`
+records what the machine gave the unit (`experiments.study._host_times`): its process's
+CPU seconds per wall second and the hypervisor's steal share while it ran, so that a slow
+unit can be told from a busy host.
 """
 
 from __future__ import annotations

@@ -4,9 +4,11 @@ one real unit end to end (train, copy, skip on the second call)."""
 import dataclasses
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -281,6 +283,17 @@ def test_every_arm_resolves_to_its_own_choices():
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
 
+def test_host_times_say_what_the_machine_gave_a_unit():
+    ticks, cpu, start = study._cpu_ticks(), time.process_time(), time.perf_counter()
+    assert ticks is not None and 0 <= ticks[0] <= ticks[1]  # (steal, total) from /proc/stat
+    while time.process_time() - cpu < 0.2:  # busy: this process's CPU time grows
+        pass
+    host = study._host_times(ticks, cpu, time.perf_counter() - start)
+    assert 0 < host["cpu_per_wall"] <= os.cpu_count() + 0.01
+    assert 0 <= host["steal_frac"] <= 1
+    assert study._host_times(None, cpu, 1.0)["steal_frac"] is None  # no /proc/stat: unknown
+
+
 @pytest.mark.slow
 def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, expert_file):
     args = [sys.executable, "-m", "experiments.study", "run", "--preset", "smoke",
@@ -296,7 +309,10 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     config = json.loads((unit / "config.json").read_text())
     assert (config["similarity"], config["guidance_space"]) == ("pixels", "pixels")
     assert any(m["guidance_mean"] != 0 for m in lines)  # the pixel guidance reached the replay
-    assert json.loads((unit / "unit.json").read_text())["expert_sha256"]
+    info = json.loads((unit / "unit.json").read_text())
+    assert info["expert_sha256"]
+    assert 0 < info["cpu_per_wall"] <= os.cpu_count() + 0.01  # the process's threads, on wall
+    assert 0 <= info["steal_frac"] <= 1  # Linux's /proc/stat is there on every test machine
     best = json.loads((unit / "eval_best.json").read_text())  # Table 1's test episodes
     assert best["episodes"] == 2 and len(best["returns"][0]) == 2
     assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
