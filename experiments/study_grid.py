@@ -60,7 +60,9 @@ for seeds 0 and 2 and 1,087 s for seed 1; `ours-beta0.05`'s, each beside another
 own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13. Each `unit.json`
 records what the machine gave the unit (`experiments.study._host_times`): its process's
 CPU seconds per wall second and the hypervisor's steal share while it ran, so that a slow
-unit can be told from a busy host.
+unit can be told from a busy host. `ours-beta0.05`'s defend_center seeds 18 and 19 took
+2,508 and 2,460 s with 0.96 CPU seconds per wall second and 0.14% steal: those slow
+units had their core, so what slowed them was not the hypervisor taking it away.
 """
 
 from __future__ import annotations
