@@ -151,11 +151,12 @@ def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100) -> 
     from sgrl.train import train
 
     start, start_cpu, start_ticks = time.perf_counter(), time.process_time(), _cpu_ticks()
+    commit = _commit()  # the code it trains on, whatever the checkout holds when it ends
     train(cfg)
     evaluated = evaluate_one(cfg, eval_episodes) if eval_episodes else []
     dest = _copy(cfg, arm, results, (*UNIT_FILES, *evaluated))
     expert = Path(cfg.expert)
-    info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": _commit(),
+    info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": commit,
             "expert": str(expert), "expert_sha256": _sha256(expert) if expert.exists() else None,
             "wall_s_this_call": round(wall := time.perf_counter() - start, 1),
             **_host_times(start_ticks, start_cpu, wall)}
