@@ -124,16 +124,33 @@ def _cpu_ticks() -> tuple[int, int] | None:
     return fields[7], sum(fields)
 
 
+def _cpu_name() -> str | None:
+    """The first CPU's model as Linux's /proc/cpuinfo names it, with its family and model
+    numbers (a VM's name can be as bare as "AMD EPYC"); None elsewhere."""
+    try:
+        text = Path("/proc/cpuinfo").read_text().split("\n\n", 1)[0]
+    except OSError:
+        return None
+    info = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    if "model name" not in info:
+        return None
+    return (f"{info['model name']} (family {info.get('cpu family', '?')}, "
+            f"model {info.get('model', '?')})")
+
+
 def _host_times(start_ticks, start_cpu: float, wall_s: float) -> dict:
     """What a unit's wall time was made of, for the unit-to-unit variance that
     `study_grid` reports: this process's CPU seconds (its threads, not ViZDoom's engine
     process) per wall second, and the share of the machine's CPU time that the hypervisor
-    gave to other guests (steal) while it ran; None where /proc/stat is not there."""
+    gave to other guests (steal) while it ran, and the CPU's name; None where Linux's /proc
+    files are not there."""
     end = _cpu_ticks()
     steal = None
     if start_ticks and end and end[1] > start_ticks[1]:
         steal = round((end[0] - start_ticks[0]) / (end[1] - start_ticks[1]), 4)
-    return {"cpu_per_wall": round((time.process_time() - start_cpu) / max(wall_s, 1e-9), 3),
+    return {"cpu": _cpu_name(),
+            "cpu_per_wall": round((time.process_time() - start_cpu) / max(wall_s, 1e-9), 3),
             "steal_frac": steal}
 
 
