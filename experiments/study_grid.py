@@ -62,7 +62,10 @@ records what the machine gave the unit (`experiments.study._host_times`): its pr
 CPU seconds per wall second and the hypervisor's steal share while it ran, so that a slow
 unit can be told from a busy host. `ours-beta0.05`'s defend_center seeds 18 and 19 took
 2,508 and 2,460 s with 0.96 CPU seconds per wall second and 0.14% steal: those slow
-units had their core, so what slowed them was not the hypervisor taking it away.
+units had their core, so what slowed them was not the hypervisor taking it away. On the
+same machine `ours-beta0.05`'s health seeds 12 and 13 took 2,526 and 2,392 s (0.93–0.94
+CPU s per wall s, 0.2% steal), 2.2 × seeds 10–11's 1,008–1,182 s on another: 100 updates
+took 48.5 s against 18.6–20.1 s. The machine, not the arm, sets a unit's time.
 """
 
 from __future__ import annotations
