@@ -65,7 +65,8 @@ unit can be told from a busy host. `ours-beta0.05`'s defend_center seeds 18 and 
 units had their core, so what slowed them was not the hypervisor taking it away. On the
 same machine `ours-beta0.05`'s health seeds 12 and 13 took 2,526 and 2,392 s (0.93–0.94
 CPU s per wall s, 0.2% steal), 2.2 × seeds 10–11's 1,008–1,182 s on another: 100 updates
-took 48.5 s against 18.6–20.1 s. The machine, not the arm, sets a unit's time.
+took 48.5 s against 18.6–20.1 s. So a plan should time a unit on the machine it runs
+on (its first epochs' `epoch_time`).
 """
 
 from __future__ import annotations
