@@ -9,7 +9,7 @@ A **unit** is one (task, arm, seed): one seed trained alone, so a unit finishes 
 inside a working session and its small files can be committed as soon as it ends.
 It trains in `runs/study/<task>/<arm>/seed<k>` (checkpoints: a killed unit resumes
 there) and, once finished, its `config.json`, `metrics.jsonl` and `unit.json` (the
-commit it ran on, the expert file's SHA-256, its wall time, and what the machine took of
+commit it ran on, the expert file's SHA-256, its wall time, and what the machine gave
 it: ``_host_times``) are copied to
 `results/study/<task>/<arm>/seed<k>/`, with the test-time evaluations of its best model
 that the paper's tables need (`experiments.paper.evaluate_one`: `eval_best.json`, and for
@@ -140,10 +140,10 @@ def _cpu_name() -> str | None:
 
 
 def _host_times(start_ticks, start_cpu: float, wall_s: float) -> dict:
-    """What a unit's wall time was made of, for the unit-to-unit variance that
-    `study_grid` reports: this process's CPU seconds (its threads, not ViZDoom's engine
-    process) per wall second, and the share of the machine's CPU time that the hypervisor
-    gave to other guests (steal) while it ran, and the CPU's name; None where Linux's /proc
+    """What the machine gave a unit (`study_grid` reports the unit-to-unit variance): the
+    CPU's name, this process's CPU seconds per wall second (its threads, not ViZDoom's
+    engine processes), and the share of all CPU time that the hypervisor gave to other
+    guests (steal) while it ran. The name and the steal share are None where Linux's /proc
     files are not there."""
     end = _cpu_ticks()
     steal = None

@@ -291,7 +291,8 @@ def test_host_times_say_what_the_machine_gave_a_unit():
     host = study._host_times(ticks, cpu, time.perf_counter() - start)
     assert 0 < host["cpu_per_wall"] <= os.cpu_count() + 0.01
     assert 0 <= host["steal_frac"] <= 1
-    assert "family" in host["cpu"]  # the CPU, named, so units on different machines tell apart
+    named = "model name" in Path("/proc/cpuinfo").read_text()  # x86 Linux names its CPU
+    assert ("family" in host["cpu"]) if named else host["cpu"] is None
     assert study._host_times(None, cpu, 1.0)["steal_frac"] is None  # no /proc/stat: unknown
 
 
