@@ -39,6 +39,7 @@ import tyro
 from experiments import cli, study_report
 from experiments.paper import collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
+from sgrl import allocator
 from sgrl.config import Config, ConfigError, preset, resolve
 from sgrl.tasks import TASK_NAMES
 
@@ -141,15 +142,16 @@ def _cpu_name() -> str | None:
 
 def _host_times(start_ticks, start_cpu: float, wall_s: float) -> dict:
     """What the machine gave a unit (`study_grid` reports the unit-to-unit variance): the
-    CPU's name, this process's CPU seconds per wall second (its threads, not ViZDoom's
-    engine processes), and the share of all CPU time that the hypervisor gave to other
-    guests (steal) while it ran. The name and the steal share are None where Linux's /proc
-    files are not there."""
+    CPU's name, the memory allocator (`sgrl.allocator`: glibc's malloc makes an update
+    page-fault its buffers in again), this process's CPU seconds per wall second (its
+    threads, not ViZDoom's engine processes), and the share of all CPU time that the
+    hypervisor gave to other guests (steal) while it ran. The name and the steal share are
+    None where Linux's /proc files are not there."""
     end = _cpu_ticks()
     steal = None
     if start_ticks and end and end[1] > start_ticks[1]:
         steal = round((end[0] - start_ticks[0]) / (end[1] - start_ticks[1]), 4)
-    return {"cpu": _cpu_name(),
+    return {"cpu": _cpu_name(), "allocator": allocator.active(),
             "cpu_per_wall": round((time.process_time() - start_cpu) / max(wall_s, 1e-9), 3),
             "steal_frac": steal}
 

@@ -60,5 +60,19 @@ def active() -> str:
     return "mimalloc" if "libmimalloc" in maps else "system"
 
 
+def advice(env: dict | None = None) -> str | None:
+    """What to tell a user whose process runs under glibc's malloc although mimalloc is
+    installed and not opted out of (a command run by hand, not through ``make``); None
+    otherwise. `sgrl.train` prints it: a study unit's epochs took 1.5× as long under
+    glibc's malloc (docs/performance.md, "mimalloc")."""
+    env = os.environ if env is None else env
+    if active() == "mimalloc" or not environ(env):
+        return None
+    return ("sgrl: this process runs under glibc's malloc, which page-faults every update's "
+            "buffers in again (sgrl/allocator.py); run it through make, or as "
+            "`env $(python -m sgrl.allocator) python ...`, for mimalloc, or set "
+            "SGRL_ALLOCATOR=system to keep glibc's and silence this")
+
+
 if __name__ == "__main__":
     print(" ".join(f"{k}={v}" for k, v in environ().items()))

@@ -594,6 +594,8 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
               f"memory {int(run.mesh.local(run.memory.mask)[0].sum())} pairs, allocator "
               f"{allocator.active()}, kernels "
               f"{run.lcfg.backend.name}")
+        if (advice := allocator.advice()) is not None:
+            print(advice, flush=True)
         handlers = _catch_stop_signals(run)
         start = time.perf_counter()
         epoch_start = start

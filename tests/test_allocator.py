@@ -69,3 +69,20 @@ def test_preload_runs_mimalloc_and_stops_the_page_faults():
     # faults per round against mimalloc's 33 in all).
     assert system["faults"] >= 20 * 32
     assert mimalloc["faults"] < system["faults"] / 5
+
+
+@needs_lib
+def test_advice_speaks_only_to_a_process_under_glibc_that_could_have_mimalloc():
+    code = "from sgrl import allocator; print(repr(allocator.advice()))"
+
+    def advice(env):
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                              text=True, check=True).stdout.strip()
+
+    extra = dict(kv.split("=", 1) for kv in subprocess.run(
+        [sys.executable, "-m", "sgrl.allocator"], capture_output=True, text=True,
+        env=_clean_env(), check=True).stdout.split())
+    by_hand = advice(_clean_env())  # glibc's malloc, mimalloc installed: says how to get it
+    assert "glibc" in by_hand and "env $(python -m sgrl.allocator)" in by_hand
+    assert advice({**_clean_env(), **extra}) == "None"  # the Makefile's way
+    assert advice({**_clean_env(), "SGRL_ALLOCATOR": "system"}) == "None"  # opted out

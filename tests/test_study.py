@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from experiments import stats, study, study_report
+from sgrl import allocator
 from sgrl.tasks import get_task
 
 
@@ -294,6 +295,7 @@ def test_host_times_say_what_the_machine_gave_a_unit():
     named = "model name" in Path("/proc/cpuinfo").read_text()  # x86 Linux names its CPU
     assert ("family" in host["cpu"]) if named else host["cpu"] is None
     assert study._host_times(None, cpu, 1.0)["steal_frac"] is None  # no /proc/stat: unknown
+    assert host["allocator"] == allocator.active()  # glibc's malloc slows a unit's updates
 
 
 @pytest.mark.slow
