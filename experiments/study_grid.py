@@ -60,13 +60,15 @@ for seeds 0 and 2 and 1,087 s for seed 1; `ours-beta0.05`'s, each beside another
 own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13. Each `unit.json`
 records what the machine gave the unit (`experiments.study._host_times`): its process's
 CPU seconds per wall second and the hypervisor's steal share while it ran, so that a slow
-unit can be told from a busy host. `ours-beta0.05`'s defend_center seeds 18 and 19 took
-2,508 and 2,460 s with 0.96 CPU seconds per wall second and 0.14% steal: those slow
-units had their core, so what slowed them was not the hypervisor taking it away. On the
-same machine `ours-beta0.05`'s health seeds 12 and 13 took 2,526 and 2,392 s (0.93–0.94
-CPU s per wall s, 0.2% steal), 2.2 × seeds 10–11's 1,008–1,182 s on another: 100 updates
-took 48.5 s against 18.6–20.1 s. So a plan should time a unit on the machine it runs
-on (its first epochs' `epoch_time`).
+unit can be told from a busy host, and its allocator. `ours-beta0.05`'s defend_center
+seeds 18 and 19 took 2,508 and 2,460 s with 0.96 CPU seconds per wall second and 0.14%
+steal, and its health seeds 12 and 13 2,526 and 2,392 s (0.93–0.94, 0.2% steal), 2.2 ×
+seeds 10–11's 1,008–1,182 s on another machine. Those four had their core, but they were
+started by hand without the Makefile's preload, under glibc's malloc: health seed 14's
+epochs took 51.8–58.8 s so, and 36.2–40.3 s once resumed under mimalloc on the same
+machine (docs/performance.md, "mimalloc"). Run units through `make study` (or with
+`env $(python -m sgrl.allocator)`), and time a unit on the machine it runs on (its
+first epochs' `epoch_time`).
 """
 
 from __future__ import annotations
