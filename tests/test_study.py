@@ -295,7 +295,7 @@ def test_host_times_say_what_the_machine_gave_a_unit():
     named = "model name" in Path("/proc/cpuinfo").read_text()  # x86 Linux names its CPU
     assert ("family" in host["cpu"]) if named else host["cpu"] is None
     assert study._host_times(None, cpu, 1.0)["steal_frac"] is None  # no /proc/stat: unknown
-    assert host["allocator"] == allocator.active()  # glibc's malloc slows a unit's updates
+    assert host["allocator"] in ("mimalloc", "system")  # glibc's malloc slows its updates
 
 
 @pytest.mark.slow
@@ -317,6 +317,7 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     assert info["expert_sha256"]
     assert 0 < info["cpu_per_wall"] <= os.cpu_count() + 0.01  # the process's threads, on wall
     assert 0 <= info["steal_frac"] <= 1  # Linux's /proc/stat is there on every test machine
+    assert info["allocator"] == allocator.active()  # the unit inherits this process's preload
     best = json.loads((unit / "eval_best.json").read_text())  # Table 1's test episodes
     assert best["episodes"] == 2 and len(best["returns"][0]) == 2
     assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
