@@ -284,6 +284,20 @@ def test_every_arm_resolves_to_its_own_choices():
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
 
+def test_every_hypothesis_compares_arms_of_the_grid_and_an_ablation_changes_one_choice():
+    for text, arm, base, sign in study_report.HYPOTHESES:
+        assert arm in study.ARMS and base in study.ARMS and sign in (+1, -1), text
+    ablated = {"ours-no-guidance": {"beta": (0.05, 0.0)},
+               "ours-beta0.05-half-data": {"memory_keep": (1.0, 0.5)}}
+    full = study.unit_config("basic", "ours-beta0.05", 10)
+    for arm, change in ablated.items():
+        assert any(h[1:3] == ("ours-beta0.05", arm) for h in study_report.HYPOTHESES), arm
+        cfg = study.unit_config("basic", arm, 10)
+        pairs = {f.name: (getattr(full, f.name), getattr(cfg, f.name))
+                 for f in dataclasses.fields(full) if f.name not in ("agent", "run_dir")}
+        assert {k: v for k, v in pairs.items() if v[0] != v[1]} == change
+
+
 def test_host_times_say_what_the_machine_gave_a_unit():
     ticks, cpu, start = study._cpu_ticks(), time.process_time(), time.perf_counter()
     assert ticks is not None and 0 <= ticks[0] <= ticks[1]  # (steal, total) from /proc/stat
