@@ -284,8 +284,11 @@ def paper_tables(by: dict[tuple[str, str, str], list[dict]],
             if arm != "dqn" and (stage, t, arm) in by and (stage, t, "dqn") in by:
                 speed.setdefault(arm, {})[t] = compare(by[(stage, t, arm)],
                                                        by[(stage, t, "dqn")])["auc"]
+    # The cells that hold a test (a Welch p; one seed in a cell gives none): the factor of a
+    # Bonferroni correction over the table.
+    tests = sum(bool(np.isfinite(d["welch_p"])) for per in speed.values() for d in per.values())
     return {"stage": stage, "tasks": tasks, "paper_arm": paper, "table1": table1,
-            "table2": table2, "speed_vs_dqn": speed}
+            "table2": table2, "speed_vs_dqn": speed, "speed_tests": tests}
 
 
 def build(results: Path) -> dict[str, Any]:
@@ -572,7 +575,10 @@ def tables_markdown(t: dict[str, Any]) -> list[str]:
             f"{_fmt_test(d, task)} ({d['n_a']}/{d['n_b']}; d80 "
             f"{_num(d['detectable80'], f'.{digits_of(task)}f')})" if (d := per.get(task))
             else "—" for task in tasks) + " |")
-    return out + [""]
+    n = t["speed_tests"]
+    return out + ["", f"{n} of these cells hold a test (a Welch p): a Bonferroni correction "
+                  f"over the table multiplies each p by {n} (each test at 0.05/{n} = "
+                  f"{0.05 / max(n, 1):.2g}).", ""]
 
 
 def plot(report: dict[str, Any], out: Path) -> list[Path]:

@@ -114,6 +114,8 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     assert "ours" not in tables["table1"]  # no unit of ours has a best-model evaluation
     assert tables["speed_vs_dqn"]["ours-l2"]["basic"]["n_a"] == 10
     assert "health" not in tables["speed_vs_dqn"]["ours-l2"]  # no ours-l2 unit there
+    assert tables["speed_tests"] == 4  # ours and ours-l2 on basic and defend_center
+    assert "4 of these cells hold a test" in text and "multiplies each p by 4" in text
     d80 = tables["speed_vs_dqn"]["ours-l2"]["basic"]["detectable80"]
     assert 0 < d80 < 5 and f"(10/10; d80 {d80:.2f})" in text  # basic: report.digits_of's 2
     small = {"diff": -0.0021, "welch_ci95": (-0.127, 0.1224), "welch_p": 0.848, "perm_p": 1.0}
