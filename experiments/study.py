@@ -78,6 +78,10 @@ class Args:
     eval_episodes: int = 100
     """Test episodes of each finished unit's best model (Table 1) and, for `ours`, of its
     memory dropout and self-taught policy (Table 2); 0 skips these evaluations."""
+    selfteach_steps: int = 1000
+    """Cross-entropy updates of self-teaching (`ours` units; as `make paper`'s)."""
+    selfteach_states: int = 10_000
+    """Last training states self-teaching labels and trains on."""
 
 
 def unit_config(task: str, arm: str, seed: int, root: Path = ROOT, base: str = "cpu",
@@ -164,15 +168,16 @@ def _copy(cfg: Config, arm: str, results: Path, names) -> Path:
     return dest
 
 
-def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100) -> None:
-    """Trains (or resumes) one unit, evaluates its best model, and copies its small files
-    to `results`."""
+def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100,
+             selfteach: tuple[int, int] = (10_000, 1000)) -> None:
+    """Trains (or resumes) one unit, evaluates its best model (and self-teaches on
+    `selfteach`'s (states, steps)), and copies its small files to `results`."""
     from sgrl.train import train
 
     start, start_cpu, start_ticks = time.perf_counter(), time.process_time(), _cpu_ticks()
     commit = _commit()  # the code it trains on, whatever the checkout holds when it ends
     train(cfg)
-    evaluated = evaluate_one(cfg, eval_episodes) if eval_episodes else []
+    evaluated = evaluate_one(cfg, eval_episodes, *selfteach) if eval_episodes else []
     dest = _copy(cfg, arm, results, (*UNIT_FILES, *evaluated))
     expert = Path(cfg.expert)
     info = {"task": cfg.task, "arm": arm, "seed": cfg.seed, "commit": commit,
@@ -182,12 +187,13 @@ def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100) -> 
     (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")  # last: marks it done
 
 
-def evaluate_unit(cfg: Config, arm: str, results: Path, eval_episodes: int) -> bool:
+def evaluate_unit(cfg: Config, arm: str, results: Path, eval_episodes: int,
+                  selfteach: tuple[int, int] = (10_000, 1000)) -> bool:
     """Writes a finished unit's missing evaluations from its checkpoints; False when the
     unit's run directory is not on this machine (its files in `results` are all there is)."""
     if not (Path(cfg.run_dir) / "checkpoints").is_dir():
         return False
-    dest = _copy(cfg, arm, results, evaluate_one(cfg, eval_episodes))
+    dest = _copy(cfg, arm, results, evaluate_one(cfg, eval_episodes, *selfteach))
     info = json.loads((dest / "unit.json").read_text())
     info["eval_commit"] = _commit()  # the training commit stays `commit`
     (dest / "unit.json").write_text(json.dumps(info, indent=1) + "\n")
@@ -203,6 +209,10 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
     if args.eval_episodes < 0:
         raise ConfigError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
+    for flag, value in (("--selfteach-states", args.selfteach_states),
+                        ("--selfteach-steps", args.selfteach_steps)):
+        if value < 1:
+            raise ConfigError(f"{flag} must be >= 1, got {value}")
     try:
         seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
                  else list(STAGES[args.stage]))
@@ -224,7 +234,8 @@ def run(args: Args) -> int:
         if cfg.agent != "dqn":
             collect_if_missing(Path(cfg.expert), task)
         print(f"[study] unit {n + 1}/{len(todo)}: {task} {arm} seed {seed}", flush=True)
-        run_unit(cfg, arm, results, args.eval_episodes)
+        run_unit(cfg, arm, results, args.eval_episodes,
+                 (args.selfteach_states, args.selfteach_steps))
     return 0
 
 
@@ -236,7 +247,8 @@ def evaluate(args: Args) -> int:
     print(f"[study] {args.stage}: {len(todo)} of {len(done)} finished units lack their "
           "evaluations", flush=True)
     for u in todo[:args.max_units or None]:
-        if not evaluate_unit(configs[u], u[1], results, args.eval_episodes):
+        if not evaluate_unit(configs[u], u[1], results, args.eval_episodes,
+                             (args.selfteach_states, args.selfteach_steps)):
             print(f"[study] {' '.join(map(str, u))}: no checkpoints in {configs[u].run_dir}; "
                   "skipped", flush=True)
     return 0

@@ -258,6 +258,7 @@ def test_bad_study_arguments_exit_2_with_the_fix():
                          (["run", "--stage", "nosuch"], "unknown stage"),
                          (["run", "--tasks", "nosuchtask"], "unknown task"),
                          (["evaluate", "--eval-episodes", "-1"], "--eval-episodes"),
+                         (["run", "--selfteach-steps", "0"], "--selfteach-steps must be >= 1"),
                          (["nosuchcommand"], "unknown command")):
         proc = subprocess.run([sys.executable, "-m", "experiments.study", *args],
                               capture_output=True, text=True)
@@ -320,7 +321,7 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
             "--tasks", "basic", "--arms", "beyond-pixel-guidance", "--seeds", "0",
             "--root", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
             "--out", str(tmp_path / "out"), "--expert-dir", str(expert_file.parent),
-            "--eval-episodes", "2"]
+            "--eval-episodes", "2", "--selfteach-steps", "10"]
     first = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
     unit = tmp_path / "results" / "basic" / "beyond-pixel-guidance" / "seed0"
@@ -336,6 +337,9 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     assert info["allocator"] == allocator.active()  # the unit inherits this process's preload
     best = json.loads((unit / "eval_best.json").read_text())  # Table 1's test episodes
     assert best["episodes"] == 2 and len(best["returns"][0]) == 2
+    # Its agent is ours, so Table 2's files came too, self-taught on the steps asked for.
+    assert json.loads((unit / "selfteach.json").read_text())["selfteach"]["steps"] == 10
+    assert (unit / "dropout.json").exists()
     assert all(0 < m["pairs_unique_frac"] <= 1 and "train_action_frac" in m for m in lines)
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "0 to run" in second.stdout
