@@ -37,6 +37,7 @@ from pathlib import Path
 import tyro
 
 from experiments import cli, study_report
+from experiments.paper import Args as PaperArgs
 from experiments.paper import collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
 from sgrl import allocator
@@ -78,9 +79,9 @@ class Args:
     eval_episodes: int = 100
     """Test episodes of each finished unit's best model (Table 1) and, for `ours`, of its
     memory dropout and self-taught policy (Table 2); 0 skips these evaluations."""
-    selfteach_steps: int = 1000
-    """Cross-entropy updates of self-teaching (`ours` units; as `make paper`'s)."""
-    selfteach_states: int = 10_000
+    selfteach_steps: int = PaperArgs.selfteach_steps
+    """Cross-entropy updates of self-teaching (`ours` units; `make paper`'s default)."""
+    selfteach_states: int = PaperArgs.selfteach_states
     """Last training states self-teaching labels and trains on."""
 
 
@@ -168,8 +169,8 @@ def _copy(cfg: Config, arm: str, results: Path, names) -> Path:
     return dest
 
 
-def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100,
-             selfteach: tuple[int, int] = (10_000, 1000)) -> None:
+def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int,
+             selfteach: tuple[int, int]) -> None:
     """Trains (or resumes) one unit, evaluates its best model (and self-teaches on
     `selfteach`'s (states, steps)), and copies its small files to `results`."""
     from sgrl.train import train
@@ -188,7 +189,7 @@ def run_unit(cfg: Config, arm: str, results: Path, eval_episodes: int = 100,
 
 
 def evaluate_unit(cfg: Config, arm: str, results: Path, eval_episodes: int,
-                  selfteach: tuple[int, int] = (10_000, 1000)) -> bool:
+                  selfteach: tuple[int, int]) -> bool:
     """Writes a finished unit's missing evaluations from its checkpoints; False when the
     unit's run directory is not on this machine (its files in `results` are all there is)."""
     if not (Path(cfg.run_dir) / "checkpoints").is_dir():
