@@ -253,17 +253,21 @@ def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(
     assert "| training steps on ATTACK | 0.600 | 0.210 | +0.390 [" in text
 
 
-def test_bad_study_arguments_exit_2_with_the_fix():
+def test_bad_study_arguments_exit_2_with_the_fix(tmp_path, capsys):
+    """In this process (test_cli runs `make study` with bad values end to end); the
+    directories are temporary, so a check that failed would write nothing of the repo's."""
+    dirs = ["--results", str(tmp_path / "results"), "--root", str(tmp_path / "runs"),
+            "--out", str(tmp_path / "out"), "--expert-dir", str(tmp_path / "experts")]
     for args, needle in ((["run", "--arms", "nosucharm"], "unknown arm"),
                          (["run", "--stage", "nosuch"], "unknown stage"),
                          (["run", "--tasks", "nosuchtask"], "unknown task"),
                          (["evaluate", "--eval-episodes", "-1"], "--eval-episodes"),
                          (["run", "--selfteach-steps", "0"], "--selfteach-steps must be >= 1"),
                          (["nosuchcommand"], "unknown command")):
-        proc = subprocess.run([sys.executable, "-m", "experiments.study", *args],
-                              capture_output=True, text=True)
-        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
-        assert "Traceback" not in proc.stderr
+        assert study.main([*args, *dirs]) == 2, args
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err, err
+    assert not any(tmp_path.iterdir())
 
 
 def test_every_arm_resolves_to_its_own_choices():
