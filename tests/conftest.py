@@ -1,7 +1,17 @@
+import os
 from pathlib import Path
 
-import jax
-import pytest
+# The suite compiles every XLA program with LLVM at -O0, here and in every subprocess
+# (they inherit the environment): the same HLO programs, the same arithmetic (XLA's CPU
+# backend has no fast-math either way), built in about a third of the time. Measured on
+# two test_learner tests (11 cases, one core): 330 s at the default level, 125 s at -O0.
+# A test checks what a program computes, not how fast; speed is `make bench`'s job, and
+# `make exp` and the study compile at the default level.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads it when it starts)
+import pytest  # noqa: E402
 
 # Catch a reused PRNG key anywhere in the suite (STYLE.md: no hidden RNG).
 jax.config.update("jax_debug_key_reuse", True)

@@ -23,7 +23,9 @@ from sgrl.config import ConfigError
 from sgrl.logs import deterministic_fields, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
-FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+# Added to the suite's own XLA_FLAGS (tests/conftest.py), not in their place.
+FOUR_DEVICES = {"XLA_FLAGS": " ".join([os.environ.get("XLA_FLAGS", ""),
+                                       "--xla_force_host_platform_device_count=4"]).strip()}
 # The guidance reward is a cosine between consecutive states' φ difference and g; for
 # nearly equal frames it amplifies rounding, so its epoch mean (and the TPG loss that
 # uses it) agrees to a few percent, the rest to 1e-3. The total loss is td + tpg, so it

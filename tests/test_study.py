@@ -255,7 +255,7 @@ def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(
 
 def test_bad_study_arguments_exit_2_with_the_fix(tmp_path, capsys):
     """In this process (test_cli runs `make study` with bad values end to end); the
-    directories are temporary, so a check that failed would write nothing of the repo's."""
+    directories are temporary, so a check that failed would write nothing into the repository."""
     dirs = ["--results", str(tmp_path / "results"), "--root", str(tmp_path / "runs"),
             "--out", str(tmp_path / "out"), "--expert-dir", str(tmp_path / "experts")]
     for args, needle in ((["run", "--arms", "nosucharm"], "unknown arm"),
