@@ -35,11 +35,17 @@ $(STAMP): pyproject.toml setup.py $(wildcard sgrl/kernels/_native/*.cc sgrl/kern
 	$(PY) -m sgrl.kernels
 	touch $(STAMP)
 
+# The suite runs on TEST_WORKERS pytest-xdist workers, a file to a worker (a module's
+# fixtures, such as test_train's reference run, are built once); TEST_WORKERS=0 runs it
+# in this process.
+TEST_WORKERS ?= 2
+PYTEST = $(RUNPY) -m pytest -q -ra -n $(TEST_WORKERS) --dist loadfile
+
 test: $(STAMP)
-	$(RUNPY) -m pytest -q -ra $(ARGS)
+	$(PYTEST) $(ARGS)
 
 test-fast: $(STAMP)
-	$(RUNPY) -m pytest -q -ra -m "not slow" $(ARGS)
+	$(PYTEST) -m "not slow" $(ARGS)
 
 bench: $(STAMP)
 	$(RUNPY) -m experiments.bench $(ARGS)

@@ -2,11 +2,11 @@ import os
 from pathlib import Path
 
 # The suite compiles every XLA program with LLVM at -O0, here and in every subprocess
-# (they inherit the environment): the same HLO programs, the same arithmetic (XLA's CPU
-# backend has no fast-math either way), built in about a third of the time. Measured on
-# two test_learner tests (11 cases, one core): 330 s at the default level, 125 s at -O0.
-# A test checks what a program computes, not how fast; speed is `make bench`'s job, and
-# `make exp` and the study compile at the default level.
+# (they inherit the environment): the same HLO programs and the same arithmetic (XLA's
+# CPU backend has no fast-math either way), compiled faster. Two test_learner tests (11
+# cases, one core) took 330 s at the default level and 125 s at -O0. A test checks what
+# a program computes, not how fast: speed is `make bench`'s job, and `make exp` and the
+# study compile at the default level.
 os.environ["XLA_FLAGS"] = " ".join(
     [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip()
 
@@ -23,9 +23,19 @@ def _one_compilation_cache_for_the_subprocesses(tmp_path_factory):
     compilation cache, fresh for each session: a 2-seed ours smoke run took 54 s with a
     cold cache and 26 s with a warm one, with identical metrics. The pytest process
     itself read its JAX settings at import and keeps compiling in memory (tests inspect
-    freshly compiled executables)."""
+    freshly compiled executables).
+
+    Under pytest-xdist (`make test` runs two workers) the workers share the cache too: it
+    lives beside their own temporary directories, in the session's. An entry read while
+    another process writes it fails to load, and JAX then warns and compiles it itself."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        cache = base.parent / "xla-cache"  # the session's directory, above popen-gw<i>
+        cache.mkdir(exist_ok=True)
+    else:
+        cache = tmp_path_factory.mktemp("xla-cache")
     patch = pytest.MonkeyPatch()
-    patch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.mktemp("xla-cache")))
+    patch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
     patch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     yield
     patch.undo()
