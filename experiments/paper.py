@@ -51,7 +51,8 @@ class Args:
     epochs: int | None = None
     """Override the preset's number of epochs."""
     eval_episodes: int = 100
-    """Test episodes per seed for Table 1, the memory dropout and self-teaching."""
+    """Test episodes per seed for Table 1, the memory dropout and self-teaching (0 skips
+    these evaluations, as `--no-evaluate` does)."""
     selfteach_steps: int = 1000
     """Cross-entropy updates of self-teaching."""
     selfteach_states: int = 10_000
@@ -70,6 +71,16 @@ def parse_list(text: str, valid: tuple[str, ...], what: str) -> list[str]:
         raise ConfigError(f"unknown {what} {bad or text!r}; choose from {', '.join(valid)}"
                           " or all")
     return names
+
+
+def check_evaluation(eval_episodes: int, selfteach_states: int, selfteach_steps: int) -> None:
+    """Refuses evaluation settings with a ConfigError before any training, not after it."""
+    if eval_episodes < 0:
+        raise ConfigError(f"--eval-episodes must be >= 0, got {eval_episodes}")
+    for flag, value in (("--selfteach-states", selfteach_states),
+                        ("--selfteach-steps", selfteach_steps)):
+        if value < 1:
+            raise ConfigError(f"{flag} must be >= 1, got {value}")
 
 
 def run_config(args: Args, task: str, agent: str, expert: Path) -> Config:
@@ -165,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         tasks = parse_list(args.tasks, TASK_NAMES, "task")
         agents = parse_list(args.agents, AGENTS, "agent")
         preset(args.preset)  # refuse an unknown preset or bad settings before any work
+        check_evaluation(args.eval_episodes, args.selfteach_states, args.selfteach_steps)
         for task in tasks:
             for agent in agents:
                 run_config(args, task, agent, expert_path(args, task))
@@ -173,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                        for agent in agents]
             for cfg in configs:
                 train_one(cfg)
-            if args.evaluate:
+            if args.evaluate and args.eval_episodes:
                 for cfg in configs:
                     evaluate_one(cfg, args.eval_episodes, args.selfteach_states,
                                  args.selfteach_steps)

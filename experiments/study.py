@@ -38,7 +38,7 @@ import tyro
 
 from experiments import cli, study_report
 from experiments.paper import Args as PaperArgs
-from experiments.paper import collect_if_missing, evaluate_one, parse_list
+from experiments.paper import check_evaluation, collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
 from sgrl import allocator
 from sgrl.config import Config, ConfigError, preset, resolve
@@ -208,12 +208,7 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     arms = parse_list(args.arms, tuple(ARMS), "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
-    if args.eval_episodes < 0:
-        raise ConfigError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
-    for flag, value in (("--selfteach-states", args.selfteach_states),
-                        ("--selfteach-steps", args.selfteach_steps)):
-        if value < 1:
-            raise ConfigError(f"{flag} must be >= 1, got {value}")
+    check_evaluation(args.eval_episodes, args.selfteach_states, args.selfteach_steps)
     try:
         seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
                  else list(STAGES[args.stage]))

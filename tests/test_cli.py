@@ -38,6 +38,24 @@ def test_bad_input_exits_2_with_a_message_and_writes_nothing(argv, message, tmp_
     assert not run.exists()
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--selfteach-steps", "0"], "--selfteach-steps must be >= 1, got 0"),
+    (["--selfteach-states", "-5"], "--selfteach-states must be >= 1, got -5"),
+    (["--eval-episodes", "-1"], "--eval-episodes must be >= 0, got -1"),
+    (["--agents", "ours,ppo"], "unknown agent ['ppo']"),
+])
+def test_bad_paper_arguments_exit_2_before_any_training(argv, message, tmp_path, capsys):
+    """`make paper`'s evaluation settings are refused before a dataset is collected or
+    an agent trained, not after the training they would have followed."""
+    from experiments import paper
+
+    dirs = ["--root", str(tmp_path / "runs"), "--expert-dir", str(tmp_path / "experts")]
+    assert paper.main(["--tasks", "basic", "--preset", "smoke", *argv, *dirs]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not any(tmp_path.iterdir())
+
+
 def test_resolve_fills_task_defaults_and_variants():
     cfg = resolve(Config(task="DoomCorridor", agent="ours-half-data"))
     assert (cfg.task, cfg.lr, cfg.target_period, cfg.replay_capacity) == (
