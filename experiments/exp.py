@@ -33,17 +33,18 @@ def parse(argv: list[str]) -> Config:
 
 def main(argv: list[str] | None = None) -> int:
     from experiments import cli
-    from sgrl.train import train
 
     argv = sys.argv[1:] if argv is None else argv
     check = "--check" in argv
 
     def body():
-        cfg = parse([a for a in argv if a != "--check"])
+        # Checked before JAX is imported: a refusal, or `--check`, takes about a second.
+        cfg = resolve(parse([a for a in argv if a != "--check"]))
         if check:
-            resolve(cfg)
-        else:
-            train(cfg)
+            return
+        from sgrl.train import train
+
+        train(cfg)
 
     return cli.exit_status(body)
 

@@ -7,9 +7,9 @@ states of its task with a uniformly random policy (seeded), and prints:
 
 * the spread of φ over those states (mean ‖φ(s) − φ̄‖) against the norm of their mean,
   the same over the expert frames, and the distance between the two means;
-* for each similarity (``sgrl.subgoals.SIMILARITIES``), how many distinct pairs the
+* for each similarity (``sgrl.choices.SIMILARITIES``), how many distinct pairs the
   top-k picks over all the states (k per state at most; k alone: one set for all);
-* for each guidance space (``sgrl.learner.GUIDANCE_SPACES``), the mean guidance reward
+* for each guidance space (``sgrl.choices.GUIDANCE_SPACES``), the mean guidance reward
   r^i of the random policy's steps per action, and over the steps where the random
   action is the one the scripted expert would take in that state against the others:
   a guidance that shapes toward the expert pays more for the first (the run's own

@@ -13,19 +13,19 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from sgrl.kernels import BACKENDS
-from sgrl.learner import (
+from sgrl.choices import (
+    BACKENDS,
     GUIDANCE_SCALES,
     GUIDANCE_SPACES,
     IMITATION_SCALES,
     IMITATIONS,
     PHI_NORMS,
     SHAPINGS,
+    SIMILARITIES,
     SUBGOALS,
     TPG_RETURNS,
     Method,
 )
-from sgrl.subgoals import SIMILARITIES
 
 # Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
 # A new variant of a learner is one entry here.
@@ -43,10 +43,10 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
                                        "guidance_scale": "reward"}),
     # DQN and the expert's states labelled by an inverse-dynamics model of the agent's
-    # own transitions (`sgrl.learner.Method.imitation`; no memory, no sub-goals).
+    # own transitions (`sgrl.choices.Method.imitation`; no memory, no sub-goals).
     "beyond-idm": ("dqn", {"imitation": "idm"}),
     # DQN and potential-based shaping by a discriminator of the expert's states from the
-    # agent's (`sgrl.learner.Method.shaping`; no memory cache, no sub-goals).
+    # agent's (`sgrl.choices.Method.shaping`; no memory cache, no sub-goals).
     "beyond-disc": ("dqn", {"shaping": "disc"}),
 }
 AGENTS = tuple(AGENT_TABLE)
@@ -68,7 +68,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Config(Method):
-    """One training run (all seeds of it): the method's choices (`sgrl.learner.Method`,
+    """One training run (all seeds of it): the method's choices (`sgrl.choices.Method`,
     defined once there) and everything about the run."""
 
     preset: str = "paper"
@@ -139,7 +139,7 @@ class Config(Method):
     nan_policy: str = "stop"
     """What a non-finite loss or parameter does: `stop` the run, or `skip` the update."""
     kernels: str = "auto"
-    """How the learner's functions are computed (`sgrl.kernels.BACKENDS`): `native`
+    """How the learner's functions are computed (`sgrl.choices.BACKENDS`): `native`
     (sgrl's C++ kernels), `seed` (XLA's convolutions once per seed), `xla` (the reference)
     or `auto` (native where built, else seed). The same method in each; the run log names
     the one it ran."""

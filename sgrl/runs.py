@@ -19,6 +19,7 @@ import numpy as np
 from sgrl import datasets, kernels, seeding, subgoals
 from sgrl import learner as L
 from sgrl.checkpoint import Checkpointer
+from sgrl.choices import Method
 from sgrl.config import Config, ConfigError, learner_agent
 from sgrl.replay import Replay
 from sgrl.tasks import get_task
@@ -28,9 +29,9 @@ class RunError(RuntimeError):
     """The run cannot start or continue; the message says why and what to do."""
 
 
-# What `Config` hands the learner by name: the method's choices (`sgrl.learner.Method`,
+# What `Config` hands the learner by name: the method's choices (`sgrl.choices.Method`,
 # which both inherit) and the task's learning rate and target period.
-LEARNER_FIELDS = (*(f.name for f in dataclasses.fields(L.Method)), "lr", "target_period")
+LEARNER_FIELDS = (*(f.name for f in dataclasses.fields(Method)), "lr", "target_period")
 
 
 def kernels_backend(cfg: Config) -> L.Backend:

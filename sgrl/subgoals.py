@@ -29,13 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgrl.choices import SIMILARITIES
 from sgrl.networks import Encoder
 
 EPS = 1e-6
 """Norms below this count as zero: g = 0 and cosines = 0 (never NaN)."""
-SIMILARITIES = ("dot", "l2", "pixels")
-"""How the top-k chooses pairs: the largest ⟨q, k_i⟩, the smallest ‖q − k_i‖, or (beyond
-the paper) the expert states closest to s in the frames' own principal components."""
 
 
 @flax.struct.dataclass

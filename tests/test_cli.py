@@ -144,16 +144,17 @@ def test_bad_values_through_make_get_the_clis_one_line_error(target, var, tmp_pa
 
 
 def test_every_method_choice_reaches_the_learner_with_one_default():
-    """Each method field is defined once (`learner.Method`), and both `Config` (the command
+    """Each method field is defined once (`choices.Method`), and both `Config` (the command
     line, config.json) and `LearnerConfig` take it from there; the learner's other
     fields are the task's protocol and its backend's."""
     import dataclasses
 
     from sgrl import learner
+    from sgrl.choices import Method
     from sgrl.runs import LEARNER_FIELDS, learner_config
 
-    method = {f.name for f in dataclasses.fields(learner.Method)}
-    assert issubclass(Config, learner.Method) and issubclass(learner.LearnerConfig, learner.Method)
+    method = {f.name for f in dataclasses.fields(Method)}
+    assert issubclass(Config, Method) and issubclass(learner.LearnerConfig, Method)
     for cls in (Config, learner.LearnerConfig):  # inherited, never redefined
         assert not method & set(vars(cls).get("__annotations__", {})), cls
     l_fields = {f.name for f in dataclasses.fields(learner.LearnerConfig)}
@@ -180,22 +181,29 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     assert learner_config(gated, 7).imitation_gate == 0.25  # corridor's 7 actions
 
 
-def test_resolve_starts_no_jax_runtime():
-    """config.resolve is pure: a fresh interpreter resolves and checks a config without
-    initializing any JAX backend (the trainer names its backend itself)."""
+def test_a_config_is_resolved_and_checked_without_importing_jax(tmp_path):
+    """sgrl.config (and sgrl.choices under it) is pure data: a fresh interpreter resolves
+    and checks a config, and `make exp`'s `--check` and its refusals run, without
+    importing JAX, so they answer in about a second. The trainer names its backend itself."""
     import subprocess
     import sys
 
-    code = ("import jax._src.xla_bridge as xb\n"
+    run = tmp_path / "run"
+    code = ("import sys\n"
             "from sgrl.config import Config, resolve\n"
             "cfg = resolve(Config(task='corridor'))\n"
             "assert cfg.memory_refresh is None and cfg.lr == 5e-4\n"
             "assert resolve(Config(), backend='gpu').memory_refresh == 1\n"
             "assert resolve(Config(), backend='cpu').memory_refresh == 0\n"
-            "assert not xb._backends, xb._backends\n")
+            "from experiments import exp\n"
+            f"assert exp.main(['smoke', '--check', '--run-dir', {str(run)!r}]) == 0\n"
+            f"assert exp.main(['smoke', '--lr', '-1', '--run-dir', {str(run)!r}]) == 2\n"
+            "assert not {'jax', 'flax', 'optax'} & set(sys.modules), sorted(sys.modules)\n")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+    assert "--lr must be > 0" in proc.stderr
+    assert not run.exists()
 
 
 def test_an_agent_is_one_entry_of_the_agent_table():

@@ -29,13 +29,8 @@ import functools
 import jax
 
 from sgrl import learner, networks, subgoals
+from sgrl.choices import BACKENDS
 from sgrl.kernels import convs, native
-
-BACKENDS = ("auto", "native", "seed", "xla")
-"""``backend`` names: "native" (oneDNN's convolutions, the native pools and top-k; Linux
-x86-64 with the library built), "seed" (XLA's convolutions once per seed), "xla" (the
-reference formulations, ``learner.Backend()``), "auto" ("native" where it is built and
-the default JAX backend is the CPU, else "seed")."""
 
 _PRESETS = {
     # name: (update/refresh encoder, act encoder, refresh products, seed_vmap, top-k)
