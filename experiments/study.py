@@ -36,7 +36,7 @@ from pathlib import Path
 
 import tyro
 
-from experiments import cli, study_report
+from experiments import cli
 from experiments.paper import Args as PaperArgs
 from experiments.paper import check_evaluation, collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
@@ -259,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"unknown command {args.command!r}; choose run, evaluate or "
                               "report")
         commands[args.command](args)
+        from experiments import study_report  # scipy: imported once the units are done
+
         study_report.write(Path(args.results), Path(args.out))
 
     return cli.exit_status(body)
