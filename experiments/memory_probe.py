@@ -68,6 +68,7 @@ def random_steps(task: str, profile: str, n: int, seed: int):
 def probe(args: Args) -> dict:
     from sgrl import learner as L
     from sgrl import subgoals
+    from sgrl.choices import SIMILARITIES
     from sgrl.runs import load_trained
 
     t = load_trained(args.run_dir)
@@ -93,7 +94,7 @@ def probe(args: Args) -> dict:
     out = {"agent_phi_spread_norm": spread(phi), "expert_phi_spread_norm": spread(cache),
            "mean_distance": float(jnp.linalg.norm(phi.mean(0) - cache.mean(0))),
            "top_k": t.lcfg.top_k}
-    for sim in subgoals.SIMILARITIES:
+    for sim in SIMILARITIES:
         idx = jax.vmap(lambda f, o, s=sim: subgoals.extract(
             params["extractor"], f, memory, t.lcfg.top_k, t.lcfg.eps, s, o)[1]["idx"])(phi, obs)
         out[f"distinct_pairs_{sim}"] = int(len(np.unique(np.asarray(idx))))
