@@ -117,19 +117,17 @@ def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference
     assert det(run) == det(reference)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_sigint_and_sigterm_checkpoint_and_resume(signum, reference, tmp_path, expert_file):
+def test_sigterm_checkpoints_and_resumes(reference, tmp_path, expert_file):
+    """SIGTERM to the trainer alone, as a scheduler sends it. Ctrl-C (SIGINT to the whole
+    process group, the engines included) is the envs-per-seed test's interruption."""
     run = tmp_path / "interrupted"
     proc = exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     deadline = time.time() + 300
     while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
         time.sleep(0.05)
-    if signum == signal.SIGINT:
-        os.killpg(proc.pid, signum)  # as Ctrl-C does: the engines get it too
-    else:
-        proc.send_signal(signum)  # as a scheduler does
+    proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signum, out
+    assert proc.returncode == 143, out
     assert "checkpoint saved" in out
     run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     assert det(run) == det(reference)
@@ -196,7 +194,7 @@ def test_a_failed_engine_is_restarted_and_changes_nothing_else(fault, reference,
 
 def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path,
                                                                          expert_file):
-    """`--envs-per-seed 2`: two replay streams per seed; a SIGINT and resume changes nothing."""
+    """`--envs-per-seed 2`: two replay streams per seed; a Ctrl-C and resume changes nothing."""
     from sgrl import selfteach
     from sgrl.runs import load_replay, load_trained
 
@@ -209,9 +207,9 @@ def test_envs_per_seed_gathers_the_same_step_counts_and_resumes_exactly(tmp_path
     deadline = time.time() + 300
     while time.time() < deadline and not read_metrics(run / "metrics.jsonl"):
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C does: the engines get it too
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 130, out
+    assert proc.returncode == 130 and "checkpoint saved" in out, out
     run_exp(args(run))
     assert det(run) == det(full)
     lines = read_metrics(full / "metrics.jsonl")
