@@ -22,12 +22,14 @@ from sgrl.kernels import convs, native
 BUILDS_HERE = sys.platform == "linux" and platform.machine() == "x86_64"
 
 
-def _multiplies_in_bf16() -> bool:
-    """Whether this CPU has bf16 arithmetic. oneDNN's fpmath_mode::bf16 is a hint: with
-    AVX512-BF16 or AMX it multiplies in bf16, without them it computes in f32."""
+def _multiplies_in_bf16() -> bool | None:
+    """Whether oneDNN's fpmath_mode::bf16, a hint, gives bf16 products on this CPU: True
+    with AMX; False without bf16 instructions (f32 products); None, oneDNN's choice, with
+    AVX512-BF16 alone. There oneDNN 3.2 runs its f32 kernel (`ONEDNN_VERBOSE=1` on an AMD
+    EPYC family 26 prints `brgconv:avx512_core ... attr-fpmath:bf16`)."""
     cpuinfo = Path("/proc/cpuinfo")
     flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
-    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    return True if "amx_bf16" in flags else None if "avx512_bf16" in flags else False
 
 
 BF16 = _multiplies_in_bf16()
@@ -64,7 +66,7 @@ def test_conv_and_its_vjp_equal_lax(side, c, f, k):
     chex.assert_trees_all_close(vjp(dy), vjp_ref(dy), rtol=1e-4, atol=1e-3)
 
 
-def test_bf16_products_are_close_to_fp32_and_differ_where_the_cpu_has_bf16():
+def test_bf16_products_are_close_to_fp32_and_differ_where_the_cpu_has_amx():
     x = jax.random.normal(jax.random.key(3), (4, 19, 19, 32))
     kernel = jax.random.normal(jax.random.key(4), (3, 3, 32, 32)) * 0.2
     ref = lax_conv(x, kernel)
@@ -72,6 +74,8 @@ def test_bf16_products_are_close_to_fp32_and_differ_where_the_cpu_has_bf16():
     err = float(jnp.max(jnp.abs(y - ref)) / jnp.max(jnp.abs(ref)))
     if BF16:
         assert 1e-5 < err < 1e-2  # bf16 products (8-bit mantissa), f32 accumulation
+    elif BF16 is None:
+        assert err < 1e-2  # either
     else:
         assert err < 1e-5  # the hint falls back to f32 products
     grads = jax.jit(jax.grad(lambda x, k: jnp.sum(convs.dnn_conv_bf16(x, k) ** 2),
@@ -117,7 +121,7 @@ def test_bf16_refresh_is_close_to_the_fp32_refresh_and_keeps_the_top_k():
     bf16 = jax.jit(learner.make_refresh(cfg, chunk_size=16))(params, mem).cache
     ref = jax.jit(learner.make_refresh(fp32, chunk_size=16))(params, mem).cache
     rel = float(jnp.max(jnp.abs(bf16 - ref)) / jnp.max(jnp.abs(ref)))
-    assert 0 < rel < 2e-2 if BF16 else rel < 1e-5
+    assert (0 < rel < 2e-2 if BF16 else rel < 2e-2 if BF16 is None else rel < 1e-5), rel
 
 
 def flax_pool_bias_relu(y, bias):
