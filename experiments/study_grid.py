@@ -68,7 +68,9 @@ started by hand without the Makefile's preload, under glibc's malloc: health see
 epochs took 51.8–58.8 s so, and 36.2–40.3 s once resumed under mimalloc on the same
 machine (docs/performance.md, "mimalloc"). Run units through `make study` (or with
 `env $(python -m sgrl.allocator)`), and time a unit on the machine it runs on (its
-first epochs' `epoch_time`).
+first epochs' `epoch_time`). On an AMD EPYC family 26 (`cpu` in `unit.json`), two
+pinned side by side with a test run beside them most of the time, the units of
+`ours-l2`, `-baseline`, `-const-g` and `-frozen` took 14.1–24.9 min each.
 """
 
 from __future__ import annotations
