@@ -22,17 +22,18 @@ from sgrl.kernels import convs, native
 BUILDS_HERE = sys.platform == "linux" and platform.machine() == "x86_64"
 
 
-def _multiplies_in_bf16() -> bool | None:
-    """Whether oneDNN's fpmath_mode::bf16, a hint, gives bf16 products on this CPU: True
-    with AMX; False without bf16 instructions (f32 products); None, oneDNN's choice, with
-    AVX512-BF16 alone. There oneDNN 3.2 runs its f32 kernel (`ONEDNN_VERBOSE=1` on an AMD
-    EPYC family 26 prints `brgconv:avx512_core ... attr-fpmath:bf16`)."""
+def _cpu_flags() -> set[str]:
     cpuinfo = Path("/proc/cpuinfo")
-    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
-    return True if "amx_bf16" in flags else None if "avx512_bf16" in flags else False
+    return set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
 
 
-BF16 = _multiplies_in_bf16()
+# oneDNN's fpmath_mode::bf16 is a hint. With AMX it multiplies in bf16 (MUST_BF16); with
+# AVX512-BF16 alone it may (MAY_BF16): oneDNN 3.2 runs its f32 kernel there
+# (`ONEDNN_VERBOSE=1` on an AMD EPYC family 26 prints `brgconv:avx512_core ...
+# attr-fpmath:bf16`); without either it computes in f32.
+FLAGS = _cpu_flags()
+MUST_BF16 = "amx_bf16" in FLAGS
+MAY_BF16 = MUST_BF16 or "avx512_bf16" in FLAGS
 pytestmark = pytest.mark.skipif(not BUILDS_HERE and not native.available(),
                                 reason="oneDNN convolutions are built on Linux x86-64 only")
 
@@ -72,12 +73,10 @@ def test_bf16_products_are_close_to_fp32_and_differ_where_the_cpu_has_amx():
     ref = lax_conv(x, kernel)
     y = jax.jit(convs.dnn_conv_bf16)(x, kernel)
     err = float(jnp.max(jnp.abs(y - ref)) / jnp.max(jnp.abs(ref)))
-    if BF16:
-        assert 1e-5 < err < 1e-2  # bf16 products (8-bit mantissa), f32 accumulation
-    elif BF16 is None:
-        assert err < 1e-2  # either
-    else:
-        assert err < 1e-5  # the hint falls back to f32 products
+    # bf16 products (8-bit mantissa) with f32 accumulation, or f32 products.
+    assert err < (1e-2 if MAY_BF16 else 1e-5)
+    if MUST_BF16:
+        assert err > 1e-5
     grads = jax.jit(jax.grad(lambda x, k: jnp.sum(convs.dnn_conv_bf16(x, k) ** 2),
                              (0, 1)))(x, kernel)
     ref_grads = jax.grad(lambda x, k: jnp.sum(lax_conv(x, k) ** 2), (0, 1))(x, kernel)
@@ -121,7 +120,7 @@ def test_bf16_refresh_is_close_to_the_fp32_refresh_and_keeps_the_top_k():
     bf16 = jax.jit(learner.make_refresh(cfg, chunk_size=16))(params, mem).cache
     ref = jax.jit(learner.make_refresh(fp32, chunk_size=16))(params, mem).cache
     rel = float(jnp.max(jnp.abs(bf16 - ref)) / jnp.max(jnp.abs(ref)))
-    assert (0 < rel < 2e-2 if BF16 else rel < 2e-2 if BF16 is None else rel < 1e-5), rel
+    assert rel < (2e-2 if MAY_BF16 else 1e-5) and (rel > 0 or not MUST_BF16), rel
 
 
 def flax_pool_bias_relu(y, bias):

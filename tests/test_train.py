@@ -127,7 +127,7 @@ def test_sigterm_checkpoints_and_resumes(reference, tmp_path, expert_file):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 143, out
+    assert proc.returncode == 128 + signal.SIGTERM, out
     assert "checkpoint saved" in out
     run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "3"))
     assert det(run) == det(reference)
