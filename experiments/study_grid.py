@@ -46,7 +46,9 @@ agent is the ``PAPER_CANDIDATES`` arm the rule chose (`ours-beta0.05`, with
       --arms ours-no-guidance,ours-beta0.05-half-data --seeds 10,11,12,13,14"
 
 ``SINGLE_TASK_TESTS`` adds `ours-beta0.05`'s defend_center seeds 15–19
-(`--tasks defend_center --arms ours-beta0.05 --seeds 15,16,17,18,19`).
+(`--tasks defend_center --arms ours-beta0.05 --seeds 15,16,17,18,19`) and seeds 10–19
+of `ours`, `ours-frozen`, `ours-baseline` and `ours-const-g` there, run seed by seed
+across the four arms (`--tasks defend_center --arms ours --seeds 10`, then the next arm).
 
 Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `unit.json`)
 8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
@@ -202,10 +204,21 @@ confirmation", "The discriminator arm, and when it earns its confirmation", "The
 successor with the discriminator's shaping" and "The paper's `ours` on defend_center"): screened
 like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
 beats the successor's."""
-SINGLE_TASK_TESTS = (("ours-beta0.05", "defend_center"),)
-"""(arm, task) pairs tested against `dqn` on that one task's confirmation seeds 10–19
-(n = 10/10), without the two-task requirement (docs/method.md, "The paper's method on
-defend_center alone"): faster or slower only where Welch's and the permutation p are both
-below 0.05 at the full n; ``experiments.study_report.single_task`` applies it."""
+SINGLE_TASK_TESTS = (
+    ("ours-beta0.05", "defend_center", "dqn"),
+    ("ours-frozen", "defend_center", "ours"),
+    ("ours-baseline", "defend_center", "ours"),
+    ("ours-const-g", "defend_center", "ours"),
+    ("ours-frozen", "defend_center", "dqn"),
+    ("ours-baseline", "defend_center", "dqn"),
+    ("ours-const-g", "defend_center", "dqn"),
+    ("ours", "defend_center", "dqn"),
+)
+"""(arm, task, against) tested on that one task's confirmation seeds 10–19 (n = 10/10),
+without the two-task requirement: faster or slower only where Welch's and the permutation
+p are both below 0.05 at the full n; ``experiments.study_report.single_task`` applies it.
+The first is docs/method.md's "The paper's method on defend_center alone"; the other
+seven are "The loop's confirmation on defend_center". Each was written down before any
+of its units ran."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""

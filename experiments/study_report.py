@@ -159,20 +159,20 @@ SINGLE_TASK_STAGE = "confirm"
 
 
 def single_task(by: dict[tuple[str, str, str], list[dict]]) -> list[dict[str, Any]]:
-    """``SINGLE_TASK_TESTS``' rule, fixed before its data: per (arm, task), the AUC test
-    against `dqn` on the confirmation seeds, and "faster", "slower" or "not told apart"
-    once both have every seed of the stage ("pending" until then)."""
+    """``SINGLE_TASK_TESTS``' rule, fixed before its data: per (arm, task, against), the
+    AUC test of `arm` against `against` on the confirmation seeds, and "faster", "slower"
+    or "not told apart" once both have every seed of the stage ("pending" until then)."""
     full = len(STAGES[SINGLE_TASK_STAGE])
     out = []
-    for arm, task in SINGLE_TASK_TESTS:
+    for arm, task, against in SINGLE_TASK_TESTS:
         a = [u["auc"] for u in by.get((SINGLE_TASK_STAGE, task, arm), [])]
-        b = [u["auc"] for u in by.get((SINGLE_TASK_STAGE, task, "dqn"), [])]
+        b = [u["auc"] for u in by.get((SINGLE_TASK_STAGE, task, against), [])]
         d = stats.difference(a, b) if a and b else None
         verdict = ("pending" if min(len(a), len(b)) < full
                    else "not told apart" if not stats.significant(d)
                    else "faster" if d["diff"] > 0 else "slower")
-        out.append(dict(arm=arm, task=task, n_a=len(a), n_b=len(b), full=full, auc=d,
-                        verdict=verdict))
+        out.append(dict(arm=arm, task=task, against=against, n_a=len(a), n_b=len(b),
+                        full=full, auc=d, verdict=verdict))
     return out
 
 
@@ -521,12 +521,13 @@ def successor_markdown(s: dict[str, Any]) -> list[str]:
 
 def single_task_markdown(tests: list[dict[str, Any]]) -> list[str]:
     out = [f"## Single-task tests (stage `{SINGLE_TASK_STAGE}`, docs/method.md)", "",
-           "One arm against `dqn` on one task, without the two-task requirement; called "
+           "One arm against another on one task, without the two-task requirement; called "
            "faster or slower only where both p < 0.05 with every seed of the stage.", ""]
     for t in tests:
         d = t["auc"]
         test = f"{_fmt_test(d, t['task'])} (n {d['n_a']}/{d['n_b']})" if d else "—"
-        out.append(f"- `{t['arm']}` on {t['task']}: AUC − `dqn` {test}: **{t['verdict']}**"
+        out.append(f"- `{t['arm']}` on {t['task']}: AUC − `{t['against']}` {test}: "
+                   f"**{t['verdict']}**"
                    + (f" (n {t['n_a']}/{t['n_b']} of {t['full']}/{t['full']})."
                       if t["verdict"] == "pending" else "."))
     return out + [""]

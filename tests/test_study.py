@@ -200,25 +200,32 @@ def test_the_paper_rows_take_the_beta_whose_worse_task_is_better(tmp_path):
     assert "until each has 2 seeds on both tasks" in study_report.markdown(report)
 
 
-def test_a_single_task_test_waits_for_every_seed_then_needs_both_p(tmp_path):
-    (arm, task), = study_report.SINGLE_TASK_TESTS
+@pytest.mark.parametrize("against", ["dqn", "ours"])
+def test_a_single_task_test_waits_for_every_seed_then_needs_both_p(tmp_path, against):
+    arm, task, _ = next(t for t in study_report.SINGLE_TASK_TESTS if t[2] == against)
+
+    def test_of(report):
+        (t,) = [t for t in report["single_task"] if (t["arm"], t["against"]) == (arm, against)]
+        return t
+
     seeds = list(study_report.STAGES["confirm"])
     rng = np.random.default_rng(3)
     for seed in seeds:
-        _write_unit(tmp_path, task, "dqn", seed, rng.normal(0, 1, 4))
+        _write_unit(tmp_path, task, against, seed, rng.normal(0, 1, 4))
     for seed in seeds[:-1]:  # one seed short of the stage
         _write_unit(tmp_path, task, arm, seed, rng.normal(5, 1, 4))
-    (t,) = study_report.build(tmp_path)["single_task"]
+    t = test_of(study_report.build(tmp_path))
     assert t["verdict"] == "pending" and (t["n_a"], t["n_b"]) == (len(seeds) - 1, len(seeds))
     for shift, verdict in ((5.0, "faster"), (-5.0, "slower"), (0.0, "not told apart")):
         shutil.rmtree(tmp_path / task / arm)
         for seed in seeds:
             _write_unit(tmp_path, task, arm, seed, rng.normal(shift, 1, 4))
         report = study_report.build(tmp_path)
-        (t,) = report["single_task"]
+        t = test_of(report)
         assert t["verdict"] == verdict, (shift, t["auc"])
-        assert f"`{arm}` on {task}: AUC − `dqn` " in study_report.markdown(report)
-        assert f"**{verdict}**." in study_report.markdown(report)
+        line = f"`{arm}` on {task}: AUC − `{against}` "
+        (shown,) = [x for x in study_report.markdown(report).splitlines() if line in x]
+        assert shown.endswith(f"**{verdict}**."), shown
 
 
 def test_the_exploratory_cuts_compare_the_successor_with_dqn_by_part_and_action(tmp_path):
@@ -294,6 +301,8 @@ def test_every_arm_resolves_to_its_own_choices():
 def test_every_hypothesis_compares_arms_of_the_grid_and_an_ablation_changes_one_choice():
     for text, arm, base, sign in study_report.HYPOTHESES:
         assert arm in study.ARMS and base in study.ARMS and sign in (+1, -1), text
+    for arm, task, against in study_report.SINGLE_TASK_TESTS:
+        assert {arm, against} <= set(study.ARMS) and task in study.TASKS, (arm, task, against)
     ablated = {"ours-no-guidance": {"beta": (0.05, 0.0)},
                "ours-beta0.05-half-data": {"memory_keep": (1.0, 0.5)}}
     full = study.unit_config("basic", "ours-beta0.05", 10)
