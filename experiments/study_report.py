@@ -49,11 +49,14 @@ from experiments.study_grid import (
 from sgrl.logs import read_metrics
 from sgrl.tasks import TASK_NAMES, get_task
 
-DIAGNOSTICS = ("guidance_mean", "guidance_share", "g_spread", "pairs_unique_frac",
-               "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean", "tpg_return_std",
-               "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm", "idm_acc",
-               "margin_loss", "imitation_scale", "imitation_kept",
+DIAGNOSTICS = ("guidance_mean", "guidance_reward", "guidance_share", "g_spread",
+               "pairs_unique_frac", "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean",
+               "tpg_return_std", "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm",
+               "idm_acc", "margin_loss", "imitation_scale", "imitation_kept",
                "phi_dead_frac", "disc_expert", "disc_agent", "shaping_mean")
+"""The second-half means per unit (`metrics.jsonl`), and one derived from them:
+``guidance_reward``, β·r^i per stored step (β times ``guidance_mean``), where the unit's
+guidance weight is the fixed β (`guidance_scale` "fixed"; "reward" scales it per batch)."""
 # (hypothesis, the arm whose change tests it, against which arm, the direction that
 # supports it). Numbered as in the study's issue; H5 (too short) no arm can test.
 HYPOTHESES = (
@@ -215,6 +218,9 @@ def load_units(results: Path) -> list[dict[str, Any]]:
         late = lines[len(lines) // 2:]  # the diagnostics of the second half of training
         diag = {k: float(np.mean([m[k] for m in late if m.get(k) is not None]))
                 for k in DIAGNOSTICS if any(m.get(k) is not None for m in late)}
+        cfg = json.loads((info_path.parent / "config.json").read_text())
+        if "guidance_mean" in diag and "beta" in cfg and cfg.get("guidance_scale") == "fixed":
+            diag["guidance_reward"] = cfg["beta"] * diag["guidance_mean"]
         units.append(dict(task=info["task"], arm=info["arm"], seed=info["seed"],
                           stage=stage_of(info["seed"]), commit=info.get("commit"),
                           curve=curve.tolist(), auc=float(curve.mean()),
