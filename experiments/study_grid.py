@@ -72,7 +72,9 @@ machine (docs/performance.md, "mimalloc"). Run units through `make study` (or wi
 `env $(python -m sgrl.allocator)`), and time a unit on the machine it runs on (its
 first epochs' `epoch_time`). On an AMD EPYC family 26 (`cpu` in `unit.json`), two
 pinned side by side with a test run beside them most of the time, the units of
-`ours-l2`, `-baseline`, `-const-g` and `-frozen` took 14.1–24.9 min each.
+`ours-l2`, `-baseline`, `-const-g` and `-frozen` took 14.1–24.9 min each, and their
+defend_center confirmation units, two side by side with little else running, 10.8–13.9
+min each, test-time evaluations included.
 """
 
 from __future__ import annotations
