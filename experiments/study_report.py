@@ -46,6 +46,7 @@ from experiments.study_grid import (
     TABLE_ARMS,
     TASKS,
 )
+from sgrl.choices import Method
 from sgrl.logs import read_metrics
 from sgrl.tasks import TASK_NAMES, get_task
 
@@ -219,7 +220,8 @@ def load_units(results: Path) -> list[dict[str, Any]]:
         diag = {k: float(np.mean([m[k] for m in late if m.get(k) is not None]))
                 for k in DIAGNOSTICS if any(m.get(k) is not None for m in late)}
         cfg = json.loads((info_path.parent / "config.json").read_text())
-        if "guidance_mean" in diag and "beta" in cfg and cfg.get("guidance_scale") == "fixed":
+        scale = cfg.get("guidance_scale", Method.guidance_scale)  # older configs lack it
+        if "guidance_mean" in diag and "beta" in cfg and scale == "fixed":
             diag["guidance_reward"] = cfg["beta"] * diag["guidance_mean"]
         units.append(dict(task=info["task"], arm=info["arm"], seed=info["seed"],
                           stage=stage_of(info["seed"]), commit=info.get("commit"),

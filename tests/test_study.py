@@ -86,16 +86,19 @@ def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None,
 
 
 def test_the_guidance_reward_is_beta_times_r_i_where_the_weight_is_fixed(tmp_path):
-    for arm, beta, scale in (("ours", 0.5, "fixed"), ("beyond-pixels-rscale", 0.5, "reward")):
+    for arm, cfg in (("ours", {"beta": 0.5, "guidance_scale": "fixed"}),
+                     ("ours-l2", {"beta": 0.5}),  # a config from before the field: fixed
+                     ("beyond-pixels-rscale", {"beta": 0.5, "guidance_scale": "reward"})):
         _write_unit(tmp_path, "basic", arm, 0, [1.0] * 4)
         d = tmp_path / "basic" / arm / "seed0"
-        (d / "config.json").write_text(json.dumps({"beta": beta, "guidance_scale": scale}))
+        (d / "config.json").write_text(json.dumps(cfg))
         lines = [dict(json.loads(x), guidance_mean=0.1 * e)
                  for e, x in enumerate((d / "metrics.jsonl").read_text().splitlines())]
         (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
     diag = {u["arm"]: u["diagnostics"] for u in study_report.load_units(tmp_path)}
     assert diag["ours"]["guidance_mean"] == pytest.approx(0.25)  # epochs 2-3 of 0-3
     assert diag["ours"]["guidance_reward"] == pytest.approx(0.125)
+    assert diag["ours-l2"]["guidance_reward"] == pytest.approx(0.125)
     assert "guidance_reward" not in diag["beyond-pixels-rscale"]
 
 
