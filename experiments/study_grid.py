@@ -73,7 +73,7 @@ machine (docs/performance.md, "mimalloc"). Run units through `make study` (or wi
 first epochs' `epoch_time`). On an AMD EPYC family 26 (`cpu` in `unit.json`), two
 pinned side by side with a test run beside them most of the time, the units of
 `ours-l2`, `-baseline`, `-const-g` and `-frozen` took 14.1–24.9 min each, and their
-defend_center confirmation units, two side by side with little else running, 10.8–13.9
+defend_center confirmation units, two side by side with little else running, 9.8–13.9
 min each, test-time evaluations included.
 """
 
