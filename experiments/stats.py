@@ -4,8 +4,10 @@ Every comparison reports three views of the difference of means, mean(a) − mea
 
 * **Welch's t-interval** (95%, unequal variances; ``scipy.stats.ttest_ind``);
 * **a permutation p-value** (two-sided, on the difference of means): exact over every
-  relabelling when there are at most ``EXACT_LIMIT`` of them, else Monte Carlo
-  (``scipy.stats.permutation_test``, seeded);
+  relabelling when there are at most ``EXACT_LIMIT`` of them (10 seeds against 10 are
+  C(20, 10) = 184,756, enumerated in well under a second), else Monte Carlo over
+  ``reps`` seeded draws, whose p is never below its floor 2/(reps + 1)
+  (``monte_carlo_floor``; scipy's ``permutation_test``);
 * **a percentile bootstrap interval** (seeds resampled within each group, seeded).
 
 With 3 seeds against 3, the exact permutation test can never go below p = 0.1 and the
@@ -16,13 +18,17 @@ difference this n and spread would detect with 80% power.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 from scipy import stats
 
-EXACT_LIMIT = 20_000
-"""Relabellings up to which the permutation test enumerates them all."""
+EXACT_LIMIT = 1_000_000
+"""Relabellings up to which the permutation test enumerates them all (C(22, 11) = 705,432:
+11 seeds against 11 are still exact)."""
+PERM_REPS = 100_000
+"""Monte Carlo draws of the permutation test beyond ``EXACT_LIMIT``."""
 
 
 def welch_interval(a, b, confidence: float = 0.95) -> tuple[float, float, float]:
@@ -67,17 +73,48 @@ def detectable(a, b, power: float = 0.8, alpha: float = 0.05) -> float:
     return float((stats.t.ppf(1 - alpha / 2, df) + stats.t.ppf(power, df)) * math.sqrt(va + vb))
 
 
-def permutation_p(a, b, reps: int = 100_000, seed: int = 0) -> tuple[float, str]:
-    """Two-sided permutation p-value of mean(a) − mean(b), and "exact" or "monte carlo"."""
+def monte_carlo_floor(reps: int = PERM_REPS) -> float:
+    """The least two-sided p a Monte Carlo permutation test of ``reps`` draws can give,
+    2/(reps + 1): the observed labelling counts as one of the draws, and the smaller tail
+    is doubled."""
+    return 2.0 / (reps + 1)
+
+
+def exact_permutation_p(a, b) -> float:
+    """Two-sided exact permutation p of mean(a) − mean(b) over all C(n_a + n_b, n_a) ways
+    to split the pooled values into groups of n_a and n_b: twice the smaller tail share,
+    splits whose difference is at least (at most) the observed one, capped at 1. This is
+    scipy's two-sided rule (``permutation_test``, whose Monte Carlo branch
+    ``permutation_p`` uses), so exact and Monte Carlo p answer the same question; for
+    equal group sizes it equals the share with |difference| at least |observed|. Ties
+    within 1e-9 of the observed size count as ties. The observed split is one of them, so
+    p ≥ 2/C(n_a + n_b, n_a)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) < 2 or len(b) < 2:  # (scipy's test needs two per group; so does any test)
+    x, na, n = np.concatenate([a, b]), len(a), len(a) + len(b)
+    combos = np.fromiter(itertools.chain.from_iterable(itertools.combinations(range(n), na)),
+                         dtype=np.int32, count=math.comb(n, na) * na).reshape(-1, na)
+    sum_a = x[combos].sum(1)
+    diffs = sum_a / na - (x.sum() - sum_a) / (n - na)
+    observed = a.mean() - b.mean()
+    tol = 1e-9 * max(1.0, abs(observed))
+    upper, lower = np.mean(diffs >= observed - tol), np.mean(diffs <= observed + tol)
+    return float(min(1.0, 2.0 * min(upper, lower)))
+
+
+def permutation_p(a, b, reps: int = PERM_REPS, seed: int = 0) -> tuple[float, str]:
+    """Two-sided permutation p-value of mean(a) − mean(b), and "exact" (every relabelling,
+    ``exact_permutation_p``) or "monte carlo" (``reps`` seeded draws; p ≥
+    ``monte_carlo_floor(reps)``)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:  # (a test needs two per group)
         return math.nan, "none"
-    exact = math.comb(len(a) + len(b), len(a)) <= EXACT_LIMIT
+    if math.comb(len(a) + len(b), len(a)) <= EXACT_LIMIT:
+        return exact_permutation_p(a, b), "exact"
     res = stats.permutation_test(
         (a, b), lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
         permutation_type="independent", alternative="two-sided", vectorized=True,
-        n_resamples=np.inf if exact else reps, rng=np.random.default_rng(seed))
-    return float(res.pvalue), ("exact" if exact else "monte carlo")
+        n_resamples=reps, rng=np.random.default_rng(seed))
+    return float(res.pvalue), "monte carlo"
 
 
 def bootstrap_interval(a, b, reps: int = 10_000, seed: int = 0,
@@ -102,6 +139,21 @@ def difference(a, b, seed: int = 0) -> dict:
             "welch_t": welch_t(a, b), "detectable80": detectable(a, b),
             "perm_p": p_perm, "perm": kind,
             "bootstrap_ci95": list(bootstrap_interval(a, b, seed=seed))}
+
+
+def holm(pvalues) -> list[float]:
+    """Holm's step-down adjusted p-values, in the input's order: the k-th smallest of m is
+    multiplied by (m − k + 1), made non-decreasing along that order, capped at 1. Rejecting
+    where the adjusted p < α keeps the chance of any false rejection among the m tests at
+    most α, whatever their dependence. NaN stays NaN and does not count towards m."""
+    p = np.asarray(pvalues, float)
+    out = np.full(p.shape, math.nan)
+    finite = np.flatnonzero(np.isfinite(p))
+    m, running = len(finite), 0.0
+    for k, i in enumerate(finite[np.argsort(p[finite], kind="stable")]):
+        running = max(running, min(1.0, (m - k) * p[i]))
+        out[i] = running
+    return out.tolist()
 
 
 def significant(d: dict, alpha: float = 0.05) -> bool:

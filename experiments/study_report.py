@@ -424,7 +424,11 @@ def markdown(report: dict[str, Any]) -> str:
            "`experiments/study_grid.py` (`SCHEDULE`). AUC = mean evaluation return over all "
            "epochs (5 episodes each, ε = 0.05); final = mean of the last 5 epochs. "
            "Differences are arm − `dqn` on the same stage's seeds: Welch's 95% t-interval "
-           "and p, the permutation p (exact where every relabelling can be enumerated), "
+           "and p, the two-sided permutation p (exact, over every relabelling, up to "
+           f"{stats.EXACT_LIMIT:,} of them, which covers every comparison of 11 seeds "
+           "against 11 or fewer; beyond, Monte Carlo over "
+           f"{stats.PERM_REPS:,} draws, whose p is never below "
+           f"{stats.monte_carlo_floor():.0e}), "
            "and the 95% percentile bootstrap (seeds resampled), which alone decides "
            "nothing. n is the number of seeds in each cell.", "",
            "Rebuilt from the committed files by `make study-report`.", "",

@@ -2,6 +2,7 @@
 one real unit end to end (train, copy, skip on the second call)."""
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import stats as sps
 
 from experiments import stats, study, study_report
 from sgrl import allocator
@@ -23,7 +25,6 @@ def test_welch_interval_matches_the_welch_satterthwaite_formula():
     a, b = np.array([1.0, 2.0, 4.0, 7.0]), np.array([3.0, 5.0, 6.0, 9.0, 12.0])
     va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
     df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    from scipy import stats as sps
 
     half = sps.t.ppf(0.975, df) * math.sqrt(va + vb)
     lo, hi, p = stats.welch_interval(a, b)
@@ -36,7 +37,6 @@ def test_detectable_difference_is_found_with_the_stated_power():
     rng = np.random.default_rng(3)
     a, b = rng.normal(0.0, 1.0, 10), rng.normal(0.0, 2.0, 8)
     mdd = stats.detectable(a, b)
-    from scipy import stats as sps
 
     va, vb = a.var(ddof=1) / 10, b.var(ddof=1) / 8
     df = (va + vb) ** 2 / (va**2 / 9 + vb**2 / 7)
@@ -56,15 +56,48 @@ def test_exact_permutation_of_three_against_three_cannot_go_below_a_tenth():
     assert d["welch_p"] < 0.05 and not stats.significant(d)  # the permutation test says no
 
 
-def test_monte_carlo_permutation_and_bootstrap_on_ten_seeds():
+def test_ten_against_ten_is_exact_and_matches_brute_force():
     rng = np.random.default_rng(0)
     a, b = rng.normal(1.0, 1.0, 10), rng.normal(0.0, 1.0, 10)
     d = stats.difference(a, b)
-    assert d["perm"] == "monte carlo" and d["n_a"] == d["n_b"] == 10
+    assert d["perm"] == "exact" and d["n_a"] == d["n_b"] == 10
+    # Brute force over the C(20, 10) = 184,756 splits, counted with |difference| (equal
+    # sizes: the two-sided rules agree).
+    x = np.concatenate([a, b])
+    mask = np.zeros((math.comb(20, 10), 20), bool)
+    for r, idx in enumerate(itertools.combinations(range(20), 10)):
+        mask[r, list(idx)] = True
+    diffs = (np.where(mask, x, 0).sum(1) - np.where(~mask, x, 0).sum(1)) / 10
+    assert d["perm_p"] == pytest.approx(np.mean(np.abs(diffs) >= abs(a.mean() - b.mean()) - 1e-12))
     lo, hi = d["bootstrap_ci95"]
     assert lo < d["diff"] < hi
     same = stats.difference(a, a + 0.0)
     assert same["perm_p"] == pytest.approx(1.0) and not stats.significant(same)
+
+
+@pytest.mark.parametrize("na, nb", [(2, 3), (4, 7), (10, 5), (5, 5)])
+def test_exact_permutation_is_scipys_enumeration(na, nb):
+    rng = np.random.default_rng(na * 10 + nb)
+    a, b = rng.normal(0.8, 1.0, na), rng.normal(0.0, 1.5, nb)
+    ref = sps.permutation_test((a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis),
+                               permutation_type="independent", alternative="two-sided",
+                               vectorized=True, n_resamples=np.inf).pvalue
+    assert stats.exact_permutation_p(a, b) == pytest.approx(ref, rel=1e-12)
+
+
+def test_monte_carlo_beyond_the_exact_limit_states_its_floor():
+    a, b = np.arange(13.0) + 100.0, np.arange(12.0)  # C(25, 13) = 5.2M > EXACT_LIMIT
+    p, kind = stats.permutation_p(a, b, reps=999)
+    assert kind == "monte carlo" and math.comb(25, 13) > stats.EXACT_LIMIT
+    assert p == pytest.approx(stats.monte_carlo_floor(999)) == pytest.approx(2 / 1000)
+
+
+def test_holm_adjusts_step_down_in_the_input_order():
+    adj = stats.holm([0.01, 0.04, 0.03, 0.005, math.nan])
+    # sorted 0.005, 0.01, 0.03, 0.04 (m = 4): ×4, ×3, ×2, ×1, then running maximum.
+    assert adj[:4] == pytest.approx([0.03, 0.06, 0.06, 0.02]) and math.isnan(adj[4])
+    assert stats.holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])  # capped at 1
+    assert stats.holm([0.001]) == pytest.approx([0.001])
 
 
 def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None,
