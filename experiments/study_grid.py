@@ -172,6 +172,16 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                                         "shaping: the imitation that makes basic faster and "
                                         "the shaping that leads defend_center's screening, "
                                         "together"),
+    "dqfd-idm": ("dqfd-idm", {},
+                 "sgrl's method (the agent of that name): beyond-idm3-balanced-td-ln by name, "
+                 "its config identical"),
+    "dqfd-idm-kappa": ("dqfd-idm", {"imitation_trust": "kappa"},
+                       "dqfd-idm, λ weighed by the inverse model's chance-corrected balanced "
+                       "accuracy on the agent's batch: no imitation while the model cannot yet "
+                       "tell the agent's actions apart (corridor's early labels)"),
+    "dqfd-idm-conf50": ("dqfd-idm", {"label_confidence": 0.5},
+                        "dqfd-idm, an expert state imitated only where the inverse model gives "
+                        "its label probability ≥ ½"),
     "beyond-disc": ("beyond-disc", {},
                     "dqn with potential-based shaping, Φ = D(s) of a discriminator of the "
                     "expert's frames from the agent's: the expert's states by what they "

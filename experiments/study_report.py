@@ -53,7 +53,7 @@ from sgrl.tasks import TASK_NAMES, get_task
 DIAGNOSTICS = ("guidance_mean", "guidance_reward", "guidance_share", "g_spread",
                "pairs_unique_frac", "alpha_entropy", "refresh_pairs_changed", "tpg_return_mean",
                "tpg_return_std", "q_mean", "g_norm", "g_zero_frac", "td_loss", "grad_norm",
-               "idm_acc", "margin_loss", "imitation_scale", "imitation_kept",
+               "idm_acc", "margin_loss", "imitation_scale", "imitation_kept", "idm_kappa",
                "phi_dead_frac", "disc_expert", "disc_agent", "shaping_mean")
 """The second-half means per unit (`metrics.jsonl`), and one derived from them:
 ``guidance_reward``, β·r^i per stored step (β times ``guidance_mean``), where the unit's

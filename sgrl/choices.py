@@ -18,6 +18,7 @@ SUBGOALS = ("extract", "constant")
 GUIDANCE_SPACES = ("features", "pixels", "constant")
 IMITATIONS = ("none", "idm")
 IMITATION_SCALES = ("fixed", "td")
+IMITATION_TRUSTS = ("none", "kappa")
 PHI_NORMS = ("none", "layer")
 SHAPINGS = ("none", "disc")
 SIMILARITIES = ("dot", "l2", "pixels")
@@ -112,6 +113,18 @@ class Method:
     (no gradient): the size of the TD loss's pull on Q per state, where J's pull is 1.
     On basic (TD errors of tens) c ≈ 1 and nothing changes; on defend_center (errors of
     ~0.2) the margin loss no longer outweighs TD several times over (docs/method.md)."""
+    imitation_trust: str = "none"
+    """How far the margin loss trusts the inverse model's labels ("idm";
+    ``IMITATION_TRUSTS``): "none" (λ as it is), or "kappa", λ κ with κ the inverse model's
+    chance-corrected balanced accuracy on the update's own replay batch,
+    clip((acc_bal − 1/A) / (1 − 1/A), 0, 1) (no gradient; ``losses.label_trust``). An
+    inverse model that cannot yet tell the agent's own actions apart (κ ≈ 0 at the start
+    of training) teaches nothing, so the agent starts as DQN; the imitation grows as the
+    model earns it."""
+    label_confidence: float = 0.0
+    """Leave an expert state out of the margin loss unless the inverse model gives its
+    label a probability of at least this ("idm"; 0: every labelled state counts). The
+    share kept is the metric ``imitation_kept``."""
     idm_frames: int = 2
     """How many consecutive frames the inverse model reads ("idm"): 2, (s_t, s_{t+1}); or
     3, (s_t, s_{t+1}, s_{t+2}), where an action shows one step late (defend_center's

@@ -18,6 +18,7 @@ from sgrl.choices import (
     GUIDANCE_SCALES,
     GUIDANCE_SPACES,
     IMITATION_SCALES,
+    IMITATION_TRUSTS,
     IMITATIONS,
     PHI_NORMS,
     SHAPINGS,
@@ -45,6 +46,13 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     # DQN and the expert's states labelled by an inverse-dynamics model of the agent's
     # own transitions (`sgrl.choices.Method.imitation`; no memory, no sub-goals).
     "beyond-idm": ("dqn", {"imitation": "idm"}),
+    # sgrl's method beyond the paper (docs/method.md, "dqfd-idm"): DQfD's large-margin loss
+    # on the expert's states, each labelled with the action an inverse model of the
+    # agent's own steps (s_t, s_{t+1}, s_{t+2}; class-balanced) infers, the margin in the
+    # TD loss's units, and φ = ReLU(LayerNorm(dense)). The study's
+    # beyond-idm3-balanced-td-ln, by name.
+    "dqfd-idm": ("dqn", {"imitation": "idm", "idm_frames": 3, "idm_balance": True,
+                         "imitation_scale": "td", "phi_norm": "layer"}),
     # DQN and potential-based shaping by a discriminator of the expert's states from the
     # agent's (`sgrl.choices.Method.shaping`; no memory cache, no sub-goals).
     "beyond-disc": ("dqn", {"shaping": "disc"}),
@@ -81,7 +89,9 @@ class Config(Method):
     """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped),
     or beyond the paper: beyond-pixels (similarity = pixels), beyond-pixel-guidance (and
     guidance_space = pixels, guidance_scale = reward), beyond-idm (dqn with
-    imitation = idm) and beyond-disc (dqn with shaping = disc)."""
+    imitation = idm), dqfd-idm (sgrl's method: beyond-idm with 3 frames, a
+    class-balanced inverse model, the margin in TD's units and LayerNorm on φ) and
+    beyond-disc (dqn with shaping = disc)."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
@@ -261,6 +271,14 @@ def _check(cfg: Config) -> None:
          "gates the inverse model's imitation: it needs --imitation idm (--agent beyond-idm)"),
         (cfg.imitation_scale in IMITATION_SCALES, "imitation_scale",
          f"must be one of {IMITATION_SCALES}"),
+        (cfg.imitation_trust in IMITATION_TRUSTS, "imitation_trust",
+         f"must be one of {IMITATION_TRUSTS}"),
+        (cfg.imitation_trust == "none" or cfg.imitation == "idm", "imitation_trust",
+         "weighs the inverse model's imitation: it needs --imitation idm (--agent dqfd-idm)"),
+        (0 <= cfg.label_confidence < 1, "label_confidence",
+         "must lie in [0, 1) (0: every labelled expert state is imitated)"),
+        (cfg.label_confidence == 0 or cfg.imitation == "idm", "label_confidence",
+         "filters the inverse model's labels: it needs --imitation idm (--agent dqfd-idm)"),
         (cfg.phi_norm in PHI_NORMS, "phi_norm", f"must be one of {PHI_NORMS}"),
         (cfg.shaping in SHAPINGS, "shaping", f"must be one of {SHAPINGS}"),
         (cfg.shaping == "none" or learner_agent(cfg.agent) == "dqn", "shaping",

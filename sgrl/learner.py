@@ -40,6 +40,7 @@ from sgrl.choices import (
     GUIDANCE_SCALES,
     GUIDANCE_SPACES,
     IMITATION_SCALES,
+    IMITATION_TRUSTS,
     IMITATIONS,
     SHAPINGS,
     SUBGOALS,
@@ -52,7 +53,7 @@ from sgrl.subgoals import Memory
 AGENTS = ("ours", "dqn", "lfd")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
-           "imitation_scale", "imitation_kept", "phi_dead_frac", "disc_loss",
+           "imitation_scale", "imitation_kept", "idm_kappa", "phi_dead_frac", "disc_loss",
            "disc_expert", "disc_agent", "shaping_mean")
 """Keys of the metrics dict that ``update`` returns, the same for every agent (0 if unused)."""
 
@@ -343,6 +344,8 @@ def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfi
         scale = imitation_scale(cfg, target - q_a)
         imitation = _idm_imitation(params, state, batch, memory, cfg, scale)
         weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
+        if cfg.imitation_trust == "kappa":
+            weight = weight * imitation["idm_kappa"]
         loss = (loss + imitation["idm_loss"] + imitation.get("bc_loss", 0.0)
                 + weight * scale * imitation["margin_loss"])
         extra.update(imitation, imitation_scale=scale)
@@ -450,7 +453,10 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     ``cfg.margin_encoder`` is False. With ``cfg.imitation_gate``, a cloning head μ on
     sg(φ) learns the labels ("bc_loss", its own gradient only) and the margin loss counts
     only the states ``imitation_kept`` keeps (the mean over all states: a state left out
-    adds 0).
+    adds 0); with ``cfg.label_confidence``, only those whose label has at least that
+    probability under the inverse model. With ``cfg.imitation_trust = "kappa"`` it also
+    returns "idm_kappa", the inverse model's chance-corrected balanced accuracy on the
+    agent's batch (``losses.label_trust``), by which the caller weighs the margin loss.
     """
     enc, head, idm = encoder(cfg), _head(cfg), _idm(cfg)
     three = cfg.idm_frames == 3
@@ -463,7 +469,8 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     ce = jax.vmap(losses.bc_loss)(logits, batch.action)
     idm_loss = (losses.class_balanced_mean(ce, batch.action, cfg.num_actions, valid)
                 if cfg.idm_balance else jnp.sum(valid * ce) / count)
-    idm_acc = jnp.sum(valid * (jnp.argmax(logits, -1) == batch.action)) / count
+    hits = (jnp.argmax(logits, -1) == batch.action).astype(jnp.float32)
+    idm_acc = jnp.sum(valid * hits) / count
     if three:
         memory = memory.replace(mask=memory.mask & pairs_with_successor(memory.pairs,
                                                                         memory.frames.shape[0]))
@@ -472,18 +479,28 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     s_e = memory.frames[pairs[:, 0]]
     e, e_last = idm_inputs(s_e, memory.frames[pairs[:, 1]],
                            memory.frames[pairs[:, 1] + 1] if three else None)
-    label = jnp.argmax(idm.apply(sg(params["idm"]), e, e_last), -1).astype(jnp.int32)
+    logits_label = idm.apply(sg(params["idm"]), e, e_last)
+    label = jnp.argmax(logits_label, -1).astype(jnp.int32)
     enc_params = params["encoder"] if cfg.margin_encoder else sg(params["encoder"])
     phi_e = enc.apply(enc_params, s_e)
     q_e = head.apply(params["q"], phi_e)
     margin = jax.vmap(losses.large_margin_loss, (0, 0, None))(q_e, label, scale * cfg.margin)
     out = dict(idm_loss=idm_loss, idm_acc=idm_acc)
+    if cfg.imitation_trust == "kappa":
+        balanced = losses.class_balanced_mean(hits, batch.action, cfg.num_actions, valid)
+        out["idm_kappa"] = sg(losses.label_trust(balanced, cfg.num_actions))
+    kept = None  # f32[B]: which labelled expert states the margin loss counts
+    if cfg.label_confidence > 0:
+        kept = (jnp.max(jax.nn.softmax(logits_label), -1) >= cfg.label_confidence).astype(
+            jnp.float32)
     if cfg.imitation_gate > 0:
         logits_e = PolicyHead(cfg.num_actions).apply(params["gate"], sg(phi_e))
         out["bc_loss"] = jnp.mean(jax.vmap(losses.bc_loss)(logits_e, label))
         keep = imitation_kept(sg(jax.nn.softmax(logits_e)), label, cfg.imitation_gate)
-        margin = margin * keep
-        out["imitation_kept"] = jnp.mean(keep)
+        kept = keep if kept is None else kept * keep
+    if kept is not None:
+        margin = margin * kept
+        out["imitation_kept"] = jnp.mean(kept)
     return dict(out, margin_loss=jnp.mean(margin))
 
 
@@ -519,6 +536,9 @@ def make_loss(cfg: LearnerConfig):
     if cfg.shaping not in SHAPINGS or (cfg.shaping != "none" and cfg.agent != "dqn"):
         raise ValueError(f"shaping must be one of {SHAPINGS}, and 'disc' needs the dqn "
                          f"learner; got {cfg.shaping!r} with {cfg.agent!r}")
+    if cfg.imitation_trust not in IMITATION_TRUSTS:
+        raise ValueError(f"imitation_trust must be one of {IMITATION_TRUSTS}, "
+                         f"got {cfg.imitation_trust!r}")
     if 0 < cfg.imitation_gate <= 1 / cfg.num_actions:
         raise ValueError(f"imitation_gate must exceed 1/num_actions = {1 / cfg.num_actions:.3g}"
                          f" (a uniform μ would leave every state out); got {cfg.imitation_gate}")

@@ -220,3 +220,19 @@ def large_margin_loss(q_tm1: jax.Array, a_tm1: jax.Array,
     chex.assert_type([q_tm1, a_tm1], [float, int])
     penalty = margin * (jnp.arange(q_tm1.shape[0]) != a_tm1)
     return jnp.max(q_tm1 + penalty) - q_tm1[a_tm1]
+
+
+def label_trust(balanced_accuracy: jax.Array, num_classes: int) -> jax.Array:
+    """κ = clip((acc − 1/C) / (1 − 1/C), 0, 1): a classifier's balanced accuracy with chance
+    removed, 0 for one that tells no class apart (or worse), 1 for a perfect one.
+
+    Args:
+      balanced_accuracy: f32[], the mean over the classes present of each class's recall
+        (``class_balanced_mean`` of the 0/1 hits).
+      num_classes: C ≥ 2.
+
+    Returns:
+      f32[] in [0, 1] (``Method.imitation_trust = "kappa"`` weighs the margin loss by it).
+    """
+    chance = 1.0 / num_classes
+    return jnp.clip((balanced_accuracy - chance) / (1.0 - chance), 0.0, 1.0)

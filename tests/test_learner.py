@@ -471,6 +471,60 @@ def test_imitation_decay_takes_the_margin_loss_out_linearly(memory):
             rel=1e-5)
 
 
+def test_label_trust_is_balanced_accuracy_with_chance_removed():
+    assert float(losses.label_trust(jnp.float32(1.0), 4)) == 1.0
+    assert float(losses.label_trust(jnp.float32(0.25), 4)) == 0.0  # chance: 1/C
+    assert float(losses.label_trust(jnp.float32(0.1), 4)) == 0.0  # worse than chance
+    assert float(losses.label_trust(jnp.float32(0.625), 4)) == pytest.approx(0.5)
+
+
+def test_kappa_trust_weighs_the_margin_loss_by_the_inverse_models_batch_accuracy(memory):
+    """loss = TD + inverse model + λ κ c J, κ = label_trust of the inverse model's
+    class-balanced hits on the batch's own (valid) transitions; the margin loss itself, and
+    every other metric, is the untrusted one's."""
+    cfg = dataclasses.replace(IDM, imitation_trust="kappa", imitation_weight=0.7)
+    state = init(jax.random.key(25), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(25))
+    _, m = jax.jit(learner.make_loss(cfg))(state.params, state, batch, memory)
+    _, m0 = jax.jit(learner.make_loss(dataclasses.replace(IDM, imitation_weight=0.7)))(
+        state.params, state, batch, memory)
+    # κ from the inverse model's own predictions on the batch.
+    x, x_last = learner.idm_inputs(batch.obs, batch.obs_tp1)
+    pred = np.argmax(np.asarray(learner._idm(IDM).apply(state.params["idm"], x, x_last)), -1)
+    action = np.asarray(batch.action)
+    recall = [np.mean(pred[action == a] == a) for a in np.unique(action)]
+    kappa = max(0.0, (np.mean(recall) - 1 / A) / (1 - 1 / A))
+    assert float(m["idm_kappa"]) == pytest.approx(kappa, abs=1e-6)
+    assert float(m["margin_loss"]) == pytest.approx(float(m0["margin_loss"]), rel=1e-6)
+    assert float(m["loss"]) == pytest.approx(float(
+        m["td_loss"] + m["idm_loss"] + 0.7 * kappa * m["imitation_scale"] * m["margin_loss"]),
+        rel=1e-5, abs=1e-6)
+    # A perfect inverse model (κ = 1) imitates in full; the trust has no gradient.
+    grads = jax.grad(lambda p: learner.make_loss(cfg)(p, state, batch, memory)[1]["idm_kappa"])(
+        state.params)
+    assert all(_leaves_zero(g) for g in grads.values())
+    with pytest.raises(ValueError, match="imitation_trust"):
+        learner.make_loss(dataclasses.replace(IDM, imitation_trust="always"))
+
+
+def test_label_confidence_leaves_out_the_expert_states_the_inverse_model_is_unsure_of(memory):
+    """With a threshold no label reaches, no expert state is imitated (J = 0); with 0 < τ
+    below every label's probability (≥ 1/A), every state is, and J is the unfiltered one."""
+    state = init(jax.random.key(26), IDM, SHAPE)
+    batch = make_batch(np.random.default_rng(26))
+    _, m0 = jax.jit(learner.make_loss(IDM))(state.params, state, batch, memory)
+    low = dataclasses.replace(IDM, label_confidence=1 / A - 1e-3)
+    _, m_low = jax.jit(learner.make_loss(low))(state.params, state, batch, memory)
+    assert float(m_low["imitation_kept"]) == 1.0
+    assert float(m_low["margin_loss"]) == pytest.approx(float(m0["margin_loss"]), rel=1e-6)
+    high = dataclasses.replace(IDM, label_confidence=0.999)
+    _, m_high = jax.jit(learner.make_loss(high))(state.params, state, batch, memory)
+    assert float(m_high["imitation_kept"]) == 0.0 and float(m_high["margin_loss"]) == 0.0
+    assert float(m0["margin_loss"]) > 0
+    assert float(m_high["loss"]) == pytest.approx(float(m_high["td_loss"] + m_high["idm_loss"]),
+                                                  rel=1e-6)
+
+
 def test_imitation_kept_leaves_out_the_states_where_another_action_is_likely():
     probs = jnp.array([[0.9, 0.05, 0.05, 0.0],  # the label (0) settled
                        [0.5, 0.5, 0.0, 0.0],  # a coin between the label and action 1
