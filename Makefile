@@ -21,7 +21,7 @@ RUN_DIR := $(if $(RUN),$(RUN),runs/$(TASK)-$(AGENT)-$(PRESET)-s$(SEEDS))
 # Every command runs under mimalloc (sgrl/allocator.py says why; SGRL_ALLOCATOR=system opts out).
 RUNPY  = env $$($(PY) -m sgrl.allocator) $(PY)
 
-.PHONY: install test test-fast bench exp expert paper report study study-report lint clean
+.PHONY: install test test-fast bench exp expert paper report study study-report final-report lint clean
 
 # `pip install` builds sgrl's native kernels too (setup.py: oneDNN's convolutions, the
 # pools, the top-k); where they cannot be built (no g++, not Linux x86-64) the install
@@ -70,7 +70,7 @@ paper: $(STAMP)
 	$(RUNPY) -m experiments.paper --tasks $(TASK) --seeds $(SEEDS) --envs-per-seed $(ENVS_PER_SEED) \
 	  --preset $(PRESET) $(ARGS)
 
-# The diagnostic study (experiments/study.py): STAGE=screen or confirm, resumable; then
+# The diagnostic study (experiments/study.py): STAGE=screen, dev, confirm or final, resumable; then
 # results/study.md. `make study-report` rebuilds the report from results/study/ alone.
 STAGE ?= screen
 study: $(STAMP)
@@ -78,6 +78,11 @@ study: $(STAMP)
 
 study-report: $(STAMP)
 	$(PY) -m experiments.study report $(ARGS)
+
+# The method's pre-registered final test (experiments/final.py): results/final.json and
+# final.md from the committed units of seeds 100-109 alone.
+final-report: $(STAMP)
+	$(PY) -m experiments.final $(ARGS)
 
 report: $(STAMP)
 	$(RUNPY) -m experiments.report $(ARGS)

@@ -56,7 +56,8 @@ class Args:
     """`run` (train the missing units of a stage, then report), `evaluate` (write the
     missing evaluations of a stage's finished units, then report) or `report`."""
     stage: str = "screen"
-    """`screen` (seeds 0-2) or `confirm` (seeds 10-19)."""
+    """`screen` (seeds 0-2), `dev` (3-9), `confirm` (10-19) or `final` (100-109, only
+    after the method's freeze: `experiments.final`)."""
     tasks: str = ",".join(TASKS)
     """Comma-separated tasks (the study's two by default; any of the five, or `all`)."""
     arms: str = "all"
@@ -208,6 +209,9 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     arms = parse_list(args.arms, tuple(ARMS), "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
+    if args.stage == "final" or (args.seeds and any(
+            s.strip().isdigit() and int(s) in STAGES["final"] for s in args.seeds.split(","))):
+        _check_final(arms)
     check_evaluation(args.eval_episodes, args.selfteach_states, args.selfteach_steps)
     try:
         seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
@@ -218,6 +222,21 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
                               expert_dir=Path(args.expert_dir)) for u in units}
     return units, configs, Path(args.results)
+
+
+def _check_final(arms) -> None:
+    """The final stage's seeds run only the frozen grid's arms, and only after the freeze
+    (`experiments.final.FREEZE`)."""
+    from experiments import final
+
+    if final.FREEZE is None:
+        raise ConfigError("the final stage (seeds 100–109) runs only after the method's "
+                          "freeze: set experiments.final.FREEZE in a commit of its own first "
+                          "(docs/method.md, \"The final test\")")
+    allowed = ("dqn", final.FREEZE["method"], *final.FREEZE.get("secondary", ()))
+    if extra := [a for a in arms if a not in allowed]:
+        raise ConfigError(f"the final stage runs only the frozen arms ({', '.join(allowed)}); "
+                          f"not {', '.join(extra)}")
 
 
 def run(args: Args) -> int:

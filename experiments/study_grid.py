@@ -188,7 +188,11 @@ ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
                     "show, not by the actions they can be labelled with (lfd on "
                     "defend_center)"),
 }
-STAGES = {"screen": range(0, 3), "confirm": range(10, 20)}
+STAGES = {"screen": range(0, 3), "dev": range(3, 10), "confirm": range(10, 20),
+          "final": range(100, 110)}
+"""Seeds of each stage. `screen` and `dev` together are the method's development seeds
+0–9, free to explore; `final` is the method's pre-registered test (`experiments.final`),
+run only after its freeze."""
 TASKS = ("basic", "defend_center")
 """The study's tasks: its hypotheses are tested on both. The paper's tables take the
 confirmation stage's units of any of the five tasks (`sgrl.tasks.TASK_NAMES`)."""

@@ -376,7 +376,8 @@ def coverage(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
 
 
 def coverage_markdown(c: dict[str, Any]) -> list[str]:
-    cols = [(t, s) for t in c["tasks"] for s in STAGES]
+    used = [s for s in STAGES if any(per[t][s] for per in c["n"].values() for t in c["tasks"])]
+    cols = [(t, s) for t in c["tasks"] for s in used]  # (stages no unit has yet left out)
     out = ["## What the grid holds", "",
            "Finished seeds per arm, task and stage (screening: 3 seeds of every arm on both "
            "tasks; confirmation: 10 of the arms that matter; — : none yet).", "",

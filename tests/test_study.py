@@ -175,11 +175,12 @@ def test_report_from_unit_files_tests_each_arm_and_states_n(tmp_path):
     # What the grid holds: every arm of the grid, run or not, per task and stage.
     cov = report["coverage"]
     assert cov["tasks"] == ["basic", "defend_center", "health"]
-    assert cov["n"]["dqn"]["basic"] == {"screen": 0, "confirm": 10}
+    assert cov["n"]["dqn"]["basic"] == {"screen": 0, "dev": 0, "confirm": 10, "final": 0}
     assert cov["n"]["dqn"]["health"]["confirm"] == 1
-    assert cov["n"]["ours-frozen"]["defend_center"] == {"screen": 0, "confirm": 0}
-    assert "| `ours-l2` | — | 10 | — | 10 | — | — |" in text
-    assert "| `ours-frozen` | — | — | — | — | — | — |" in text
+    assert cov["n"]["ours-frozen"]["defend_center"] == {
+        "screen": 0, "dev": 0, "confirm": 0, "final": 0}
+    assert "| `ours-l2` | 10 | 10 | — |" in text  # (stages without units: no column)
+    assert "| `ours-frozen` | — | — | — |" in text
 
 
 def test_the_successor_is_the_candidate_whose_worse_task_is_better(tmp_path):
