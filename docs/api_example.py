@@ -16,7 +16,7 @@ frames = rng.integers(0, 256, (N + 1, 80, 80, 1), dtype=np.uint8)
 memory = subgoals.make_memory(frames, np.stack([np.arange(N), np.arange(1, N + 1)], 1))
 
 # 2. S seeds of the learner: every leaf gets a leading [S] axis.
-cfg = learner.LearnerConfig(agent="ours", num_actions=4, n_step=5)
+cfg = learner.LearnerConfig(head="factorized", num_actions=4, n_step=5)
 state = jax.jit(jax.vmap(partial(learner.init, cfg=cfg)))(
     jax.random.split(jax.random.key(0), S))
 

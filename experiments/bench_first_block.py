@@ -22,7 +22,7 @@ B, SHAPE, N_STEP = 64, (80, 80, 1), 5
 
 
 def _update_time(backend) -> float:
-    cfg = learner.LearnerConfig(agent="dqn", num_actions=4, n_step=N_STEP, backend=backend)
+    cfg = learner.LearnerConfig(head="q", num_actions=4, n_step=N_STEP, backend=backend)
     rng = np.random.default_rng(0)
     u8 = lambda: rng.integers(0, 256, (B, *SHAPE), dtype=np.uint8)  # noqa: E731
     z = np.zeros((B, N_STEP), np.float32)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import allocator, kernels, learner, subgoals
+from sgrl import agents, allocator, kernels, learner, subgoals
 from sgrl.kernels import native
 
 B, N_PAIRS, SHAPE, N_STEP, A = 64, 10_000, (80, 80, 1), 5, 4
@@ -133,7 +133,7 @@ def update_flops(cfg, obs_hw=SHAPE[:2]) -> float:
     layers.append((cfg.hidden * cfg.num_actions, True))
     fwd = sum(m for m, _ in layers)
     bwd = sum(m * (2 if dx else 1) for m, dx in layers)
-    if cfg.agent != "ours":
+    if cfg.head != "factorized":
         return 2.0 * B * (2 * fwd + bwd)
     extractor = 2 * N_PAIRS * cfg.hidden * cfg.key_dim + 2 * B * N_PAIRS * cfg.key_dim
     return 2.0 * (B * (3 * fwd + bwd) + extractor)
@@ -186,7 +186,7 @@ IMPLS = ("conv", "lax+custom", "seed", "patches", "onednn")
 def lcfg(agent: str, kernels_name: str = "auto", **backend) -> learner.LearnerConfig:
     """A learner config of this benchmark's A actions on ``kernels.backend(kernels_name,
     **backend)``."""
-    return learner.LearnerConfig(agent=agent, num_actions=A,
+    return learner.LearnerConfig(head=agents.get(agent).head, num_actions=A,
                                  backend=kernels.backend(kernels_name, **backend))
 
 

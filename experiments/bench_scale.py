@@ -68,7 +68,7 @@ def overhead(S: int = 2) -> None:
     from sgrl import learner as L
     from sgrl.train import Learner, _finite_or_unchanged
 
-    cfg = L.LearnerConfig(agent="ours", num_actions=4, backend=kernels.backend())
+    cfg = L.LearnerConfig(head="factorized", num_actions=4, backend=kernels.backend())
     rng = np.random.default_rng(0)
     memory = subgoals.broadcast_seeds(make_memory(rng, cfg), S)
     axes = subgoals.seed_axes(memory)

@@ -72,9 +72,9 @@ def main(args: Args) -> None:
         raise SystemExit(f"disc_probe: {e}; pass a run directory that holds checkpoints "
                          "(runs/study/<task>/<arm>/seed<k>)") from None
     lcfg = trained.lcfg
-    if lcfg.agent != "dqn":
+    if lcfg.head != "q":
         raise SystemExit(f"disc_probe: {args.run_dir} is not a dqn-learner run (learner "
-                         f"{lcfg.agent!r})")
+                         f"{lcfg.head!r})")
     params = jax.tree.map(lambda v: v[0], trained.params)
     rep = load_replay(args.run_dir, trained)
     ended = rep["terminated"][0] | rep["truncated"][0]

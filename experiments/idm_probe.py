@@ -85,8 +85,8 @@ def probe_labels(run_dir: str) -> dict:
 
     trained = load_trained(run_dir)
     lcfg, A = trained.lcfg, trained.lcfg.num_actions
-    if lcfg.agent != "dqn":
-        raise SystemExit(f"{run_dir} is not a dqn or beyond-idm run (learner {lcfg.agent!r})")
+    if lcfg.head != "q":
+        raise SystemExit(f"{run_dir} is not a dqn or beyond-idm run (learner {lcfg.head!r})")
     has_idm = lcfg.imitation == "idm"
     params = jax.tree.map(lambda x: x[0], trained.params)
     expert = datasets.load_states(trained.cfg.expert)

@@ -72,8 +72,9 @@ def probe(args: Args) -> dict:
     from sgrl.runs import load_trained
 
     t = load_trained(args.run_dir)
-    if t.lcfg.agent != "ours":
-        raise SystemExit(f"error: {args.run_dir} is a {t.lcfg.agent} run; probe an ours run")
+    if "memory" not in L.needs(t.lcfg):
+        raise SystemExit(f"error: {args.run_dir} has no expert memory (head {t.lcfg.head}); "
+                         "probe an ours run")
     params = jax.tree.map(lambda x: x[0], t.params)
     pixel_dim = t.cfg.pixel_dim
     memory = t.memory.replace(mask=t.memory.mask[0], cache=t.memory.cache[0])

@@ -142,9 +142,11 @@ def train_one(cfg: Config) -> None:
 
 def evaluate_one(cfg: Config, episodes: int = 100, selfteach_states: int = 10_000,
                  selfteach_steps: int = 1000) -> list[str]:
-    """Writes the run's eval_best.json (Table 1), and for `ours` its dropout.json and
-    selfteach.json (Table 2); returns the names of the files it wrote or found current."""
+    """Writes the run's eval_best.json (Table 1), and for an agent with the expert memory
+    (the factorized head: `ours` and its variants) its dropout.json and selfteach.json
+    (Table 2); returns the names of the files it wrote or found current."""
     from sgrl import evaluation, selfteach
+    from sgrl import learner as L
     from sgrl.runs import load_trained
 
     start = time.perf_counter()
@@ -152,7 +154,7 @@ def evaluate_one(cfg: Config, episodes: int = 100, selfteach_states: int = 10_00
     best = evaluation.best_scores(cfg.run_dir, episodes, trained=trained)
     msg = f"best model {best['mean']:.2f} ± {best['stderr']:.2f}"
     written = [evaluation.BEST_FILE]
-    if cfg.agent == "ours":
+    if "memory" in L.needs(trained.lcfg):
         drop = evaluation.memory_dropout(cfg.run_dir, episodes, trained=trained)
         msg += ", memory " + ", ".join(f"{float(k):.0%} {v['mean']:.2f}"
                                        for k, v in drop["keeps"].items())

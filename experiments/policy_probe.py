@@ -89,9 +89,9 @@ def greedy(lcfg, params, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def main(args: Args) -> None:
     trained = load_trained(args.run_dir)
     lcfg, A = trained.lcfg, trained.lcfg.num_actions
-    if lcfg.agent != "dqn":
+    if lcfg.head != "q":
         raise SystemExit(f"{args.run_dir}: policy_probe reads dqn-learner runs (dqn, "
-                         f"beyond-idm); this one is {lcfg.agent!r}")
+                         f"beyond-idm); this one is {lcfg.head!r}")
     print(f"best model: epoch {int(trained.best_epoch[0])}, evaluated at "
           f"{float(trained.best_return[0]):.2f}; latest: step {trained.step}")
     cfg = trained.cfg  # one engine for both models: the same episodes, started once

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from sgrl import agents
 from sgrl.config import AGENTS
 from sgrl.tasks import TASK_NAMES
 
@@ -162,7 +163,7 @@ def load_results(run_dir: Path, args: Args, agent: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if args.evaluate:
         out["best"] = E.best_scores(run_dir, args.episodes, args.epsilon)
-        if agent == "ours":
+        if "memory" in agents.needs_of(agent):
             out["dropout"] = E.memory_dropout(run_dir, args.episodes, epsilon=args.epsilon)
             st = E.read_json(run_dir / selfteach.RESULT_FILE)
             scfg = selfteach.SelfTeachConfig(**st["selfteach"]) if st else None

@@ -40,8 +40,8 @@ from experiments import cli
 from experiments.paper import Args as PaperArgs
 from experiments.paper import check_evaluation, collect_if_missing, evaluate_one, parse_list
 from experiments.study_grid import ARMS, SCHEDULE, STAGES, TASKS
-from sgrl import allocator
-from sgrl.config import Config, ConfigError, preset, resolve
+from sgrl import agents, allocator
+from sgrl.config import Config, ConfigError, head, preset, resolve
 from sgrl.tasks import TASK_NAMES
 
 ROOT, RESULTS = Path("runs/study"), Path("results/study")
@@ -90,12 +90,11 @@ def unit_config(task: str, arm: str, seed: int, root: Path = ROOT, base: str = "
                 expert_dir: Path = Path("data/experts")) -> Config:
     """The resolved config of one unit (`base`: the preset under `SCHEDULE`; the study's
     units use `cpu`, the tests `smoke`, whose own epochs stand)."""
-    agent, overrides, _ = ARMS[arm]
     schedule = SCHEDULE if base == "cpu" else {}
     cfg = dataclasses.replace(
-        preset(base), task=task, agent=agent, seeds=1, seed=seed, plot=False,
+        preset(base), task=task, agent=arm, seeds=1, seed=seed, plot=False,
         run_dir=str(Path(root) / task / arm / f"seed{seed}"),
-        expert=str(Path(expert_dir) / f"{task}-paper-scripted.npz"), **schedule, **overrides)
+        expert=str(Path(expert_dir) / f"{task}-paper-scripted.npz"), **schedule)
     return resolve(cfg)
 
 
@@ -206,7 +205,7 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     """The stage's (task, arm, seed) units as `args` selects them and their configs, all
     checked before any work; and the results directory."""
     tasks = parse_list(args.tasks, TASK_NAMES, "task")
-    arms = parse_list(args.arms, tuple(ARMS), "arm")
+    arms = parse_list(args.arms, ARMS, "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
     if args.stage == "final" or (args.seeds and any(
@@ -246,7 +245,7 @@ def run(args: Args) -> int:
           f"{len(todo)} to run", flush=True)
     for n, (task, arm, seed) in enumerate(todo[:args.max_units or None]):
         cfg = configs[(task, arm, seed)]
-        if cfg.agent != "dqn":
+        if "expert_states" in agents.needs(head(cfg.agent), cfg):
             collect_if_missing(Path(cfg.expert), task)
         print(f"[study] unit {n + 1}/{len(todo)}: {task} {arm} seed {seed}", flush=True)
         run_unit(cfg, arm, results, args.eval_episodes,

@@ -79,115 +79,17 @@ min each, test-time evaluations included.
 
 from __future__ import annotations
 
-from typing import Any
-
-# name -> (agent, Config overrides, what the arm tests). Defaults are the paper's reading.
-ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
-    "dqn": ("dqn", {}, "the baseline"),
-    "ours": ("ours", {}, "the method as DESIGN.md reads the paper"),
-    "lfd": ("lfd", {}, "the paper's other baseline: DQN with the expert's states (Table 1)"),
-    "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
-    "ours-half-data": ("ours-half-data", {}, "half of the expert's pairs (Table 1)"),
-    "ours-beta0.05-half-data": ("ours-half-data", {"beta": 0.05},
-                                "half of the expert's pairs at β 0.05 (Table 1, if "
-                                "`ours-beta0.05` fills the table)"),
-    "ours-frozen": ("ours", {"tpg_weight": 0.0}, "the extractor never trains (TPG off)"),
-    "ours-const-g": ("ours", {"subgoal": "constant", "beta": 0.0},
-                     "g = 1/√V, β = 0: the factorized head alone (should match dqn)"),
-    "ours-l2": ("ours", {"similarity": "l2"}, "top-k by the closest keys (the paper's KD-tree)"),
-    "ours-baseline": ("ours", {"tpg_baseline": True}, "TPG on R_t − max_a Q(s_t, a)"),
-    "ours-task-return": ("ours", {"tpg_return": "task"},
-                         "TPG on the window's task rewards, no guidance-trained bootstrap"),
-    "ours-beta0.05": ("ours", {"beta": 0.05}, "a 10× smaller guidance weight"),
-    "ours-refresh20": ("ours", {"memory_refresh": 20}, "the memory re-encoded every 20 updates"),
-    # Beyond the paper: where the diagnostics point (docs/method.md, "Method choices").
-    "beyond-pixels": ("ours", {"similarity": "pixels"},
-                      "beyond the paper: the top-k by the closest expert frames (fixed "
-                      "principal components), not by the learned keys"),
-    "beyond-pixels-rscale": ("ours", {"similarity": "pixels", "guidance_scale": "reward"},
-                             "beyond the paper: as beyond-pixels, and the guidance in the "
-                             "task reward's units"),
-    "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
-                                       "guidance_scale": "reward"},
-                              "beyond the paper: as beyond-pixels-rscale, and the guidance "
-                              "reward compares steps in the frames' principal components "
-                              "(a fixed shaping: nothing learned moves it)"),
-    "control-bonus": ("ours", {"similarity": "pixels", "guidance_space": "constant",
-                               "guidance_scale": "reward", "beta": 0.33},
-                      "a control for beyond-pixel-guidance: its mean bonus per step "
-                      "(β · mean r^i = 0.5 · 0.66 on basic) with no expert information"),
-    "beyond-idm": ("beyond-idm", {},
-                   "beyond the paper: dqn, and the expert's states labelled with actions by "
-                   "an inverse-dynamics model of the agent's own steps, imitated by DQfD's "
-                   "large-margin loss (no memory, no sub-goals, no expert actions)"),
-    "beyond-idm3": ("beyond-idm", {"idm_frames": 3},
-                    "as beyond-idm, the inverse model reading (s_t, s_{t+1}, s_{t+2}): an "
-                    "action that shows one step late (defend_center's shots) is seen"),
-    "beyond-idm3-balanced": ("beyond-idm", {"idm_frames": 3, "idm_balance": True},
-                             "as beyond-idm3, the inverse model trained class-balanced (the "
-                             "agent's most frequent action is not its prior)"),
-    "beyond-idm3-balanced-td": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                               "imitation_scale": "td"},
-                                "as beyond-idm3-balanced, the margin loss in the TD loss's "
-                                "units (it outweighed TD and killed φ on defend_center)"),
-    "beyond-idm3-balanced-head": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                                 "margin_encoder": False},
-                                  "as beyond-idm3-balanced, the margin loss training the Q "
-                                  "head only: φ is TD's alone and cannot be silenced"),
-    "dqn-ln": ("dqn", {"phi_norm": "layer"},
-               "a control for B10: dqn with φ = ReLU(LayerNorm(dense)) (beyond the paper)"),
-    "beyond-idm3-balanced-ln": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                               "phi_norm": "layer"},
-                                "as beyond-idm3-balanced (DQfD's full-strength margin loss), "
-                                "φ = ReLU(LayerNorm(dense)): can imitation that killed φ "
-                                "pay once φ cannot die?"),
-    "beyond-idm3-balanced-td-ln": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                                  "imitation_scale": "td",
-                                                  "phi_norm": "layer"},
-                                   "as beyond-idm3-balanced-td, φ = ReLU(LayerNorm(dense)): "
-                                   "most of φ's units no longer die (phi_dead_frac 0.8–0.9 "
-                                   "in -td and in dqn)"),
-    "beyond-idm3-balanced-td-ln-decay": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                                        "imitation_scale": "td",
-                                                        "phi_norm": "layer",
-                                                        "imitation_decay": 1000},
-                                         "as beyond-idm3-balanced-td-ln, λ falling to 0 over "
-                                         "the first 1,000 of 3,000 updates: does TD, left "
-                                         "alone, keep what imitation taught (defend_center's "
-                                         "imitated policies turned to a left-right jitter)?"),
-    "beyond-idm3-balanced-td-ln-gated": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                                        "imitation_scale": "td",
-                                                        "phi_norm": "layer",
-                                                        "imitation_gate": 0.5},
-                                         "as beyond-idm3-balanced-td-ln, an expert state "
-                                         "imitated only where the agent's view does not speak "
-                                         "for another action (none at ½ or more under a "
-                                         "cloning head on φ): defend_center's expert turns "
-                                         "towards monsters off the screen"),
-    "beyond-idm3-balanced-td-ln-disc": ("beyond-idm", {"idm_frames": 3, "idm_balance": True,
-                                                       "imitation_scale": "td",
-                                                       "phi_norm": "layer",
-                                                       "shaping": "disc"},
-                                        "as beyond-idm3-balanced-td-ln, and beyond-disc's "
-                                        "shaping: the imitation that makes basic faster and "
-                                        "the shaping that leads defend_center's screening, "
-                                        "together"),
-    "dqfd-idm": ("dqfd-idm", {},
-                 "sgrl's method (the agent of that name): beyond-idm3-balanced-td-ln by name, "
-                 "its config identical"),
-    "dqfd-idm-kappa": ("dqfd-idm", {"imitation_trust": "kappa"},
-                       "dqfd-idm, λ weighed by the inverse model's chance-corrected balanced "
-                       "accuracy on the agent's batch: no imitation while the model cannot yet "
-                       "tell the agent's actions apart (corridor's early labels)"),
-    "dqfd-idm-conf50": ("dqfd-idm", {"label_confidence": 0.5},
-                        "dqfd-idm, an expert state imitated only where the inverse model gives "
-                        "its label probability ≥ ½"),
-    "beyond-disc": ("beyond-disc", {},
-                    "dqn with potential-based shaping, Φ = D(s) of a discriminator of the "
-                    "expert's frames from the agent's: the expert's states by what they "
-                    "show, not by the actions they can be labelled with (lfd on "
-                    "defend_center)"),
-}
+ARMS = ("dqn", "ours", "lfd", "ours-no-guidance", "ours-half-data", "ours-beta0.05-half-data",
+        "ours-frozen", "ours-const-g", "ours-l2", "ours-baseline", "ours-task-return",
+        "ours-beta0.05", "ours-refresh20", "beyond-pixels", "beyond-pixels-rscale",
+        "beyond-pixel-guidance", "control-bonus", "beyond-idm", "beyond-idm3",
+        "beyond-idm3-balanced", "beyond-idm3-balanced-td", "beyond-idm3-balanced-head",
+        "dqn-ln", "beyond-idm3-balanced-ln", "beyond-idm3-balanced-td-ln",
+        "beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
+        "beyond-idm3-balanced-td-ln-disc", "dqfd-idm", "dqfd-idm-kappa", "dqfd-idm-conf50",
+        "beyond-disc")
+"""The study's arms, in the report's order: each is an agent of the registry
+(`sgrl.agents.REGISTRY`, which says what it is), trained under its own name."""
 STAGES = {"screen": range(0, 3), "dev": range(3, 10), "confirm": range(10, 20),
           "final": range(100, 110)}
 """Seeds of each stage. `screen` and `dev` together are the method's development seeds

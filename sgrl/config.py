@@ -13,6 +13,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from sgrl import agents
+from sgrl.agents import REGISTRY
 from sgrl.choices import (
     BACKENDS,
     GUIDANCE_SCALES,
@@ -28,36 +30,8 @@ from sgrl.choices import (
     Method,
 )
 
-# Every agent: the learner it trains (sgrl.learner.AGENTS) and the Config fields it fixes.
-# A new variant of a learner is one entry here.
-AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
-    "ours": ("ours", {}),
-    "dqn": ("dqn", {}),
-    "lfd": ("lfd", {}),
-    "ours-no-guidance": ("ours", {"beta": 0.0}),
-    "ours-half-data": ("ours", {"memory_keep": 0.5}),
-    # Beyond the paper: the top-k over the expert frames' principal components
-    # (docs/method.md, "Method choices, and what the study found").
-    "beyond-pixels": ("ours", {"similarity": "pixels"}),
-    # ... and the guidance reward as a fixed shaping in those components, in the task
-    # reward's units (the study's arm of the same name).
-    "beyond-pixel-guidance": ("ours", {"similarity": "pixels", "guidance_space": "pixels",
-                                       "guidance_scale": "reward"}),
-    # DQN and the expert's states labelled by an inverse-dynamics model of the agent's
-    # own transitions (`sgrl.choices.Method.imitation`; no memory, no sub-goals).
-    "beyond-idm": ("dqn", {"imitation": "idm"}),
-    # sgrl's method beyond the paper (docs/method.md, "dqfd-idm"): DQfD's large-margin loss
-    # on the expert's states, each labelled with the action an inverse model of the
-    # agent's own steps (s_t, s_{t+1}, s_{t+2}; class-balanced) infers, the margin in the
-    # TD loss's units, and φ = ReLU(LayerNorm(dense)). The study's
-    # beyond-idm3-balanced-td-ln, by name.
-    "dqfd-idm": ("dqn", {"imitation": "idm", "idm_frames": 3, "idm_balance": True,
-                         "imitation_scale": "td", "phi_norm": "layer"}),
-    # DQN and potential-based shaping by a discriminator of the expert's states from the
-    # agent's (`sgrl.choices.Method.shaping`; no memory cache, no sub-goals).
-    "beyond-disc": ("dqn", {"shaping": "disc"}),
-}
-AGENTS = tuple(AGENT_TABLE)
+AGENTS = agents.AGENTS
+"""Every `--agent` name (the registry, `sgrl.agents.REGISTRY`)."""
 PRESETS = ("paper", "cpu", "smoke")
 
 # The paper's per-task learning rates and the choices DESIGN.md fills in where it is silent.
@@ -86,12 +60,8 @@ class Config(Method):
     profile: str = "paper"
     """Environment settings: `paper` (gym-doom 2017) or `vizdoom` (stock scenario files)."""
     agent: str = "ours"
-    """ours, dqn, lfd, ours-no-guidance (beta = 0), ours-half-data (50% of pairs dropped),
-    or beyond the paper: beyond-pixels (similarity = pixels), beyond-pixel-guidance (and
-    guidance_space = pixels, guidance_scale = reward), beyond-idm (dqn with
-    imitation = idm), dqfd-idm (sgrl's method: beyond-idm with 3 frames, a
-    class-balanced inverse model, the margin in TD's units and LayerNorm on φ) and
-    beyond-disc (dqn with shaping = disc)."""
+    """An entry of the agent registry (`sgrl.agents.REGISTRY`: ours, dqn, lfd, sgrl's
+    method dqfd-idm, and every arm of the study); it fixes the fields it names."""
     seeds: int = 1
     """Number of independent runs trained together (a leading [S] axis everywhere)."""
     seed: int = 0
@@ -188,14 +158,16 @@ def resolve(cfg: Config, backend: str | None = None) -> Config:
         task = get_task(cfg.task, cfg.profile)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    if cfg.agent not in AGENTS:
-        raise ConfigError(f"unknown agent {cfg.agent!r}; choose one of {', '.join(AGENTS)}")
+    try:
+        agents.get(cfg.agent)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     defaults = TASK_DEFAULTS[task.name]
     filled = {k: (defaults[k] if getattr(cfg, k) is None else getattr(cfg, k))
               for k in defaults}
     if cfg.memory_refresh is None and backend is not None:
         filled["memory_refresh"] = 1 if backend == "gpu" else 0
-    filled.update(AGENT_TABLE[cfg.agent][1])
+    filled.update(REGISTRY[cfg.agent].overrides)
     run_dir = cfg.run_dir or f"runs/{task.name}-{cfg.agent}-{cfg.preset}"
     expert = cfg.expert or f"data/experts/{task.name}-{cfg.profile}-scripted.npz"
     out = dataclasses.replace(cfg, task=task.name, run_dir=run_dir, expert=expert, **filled)
@@ -203,10 +175,9 @@ def resolve(cfg: Config, backend: str | None = None) -> Config:
     return out
 
 
-def learner_agent(agent: str) -> str:
-    """The learner behind an agent name (`AGENT_TABLE`): variants share their learner's
-    update."""
-    return AGENT_TABLE[agent][0]
+def head(agent: str) -> str:
+    """The learner's head of an agent (`sgrl.agents.HEADS`)."""
+    return REGISTRY[agent].head
 
 
 def _check(cfg: Config) -> None:
@@ -256,8 +227,8 @@ def _check(cfg: Config) -> None:
          "must be >= 1"),
         (cfg.tpg_weight >= 0, "tpg_weight", "must be >= 0"),
         (cfg.imitation in IMITATIONS, "imitation", f"must be one of {IMITATIONS}"),
-        (cfg.imitation == "none" or learner_agent(cfg.agent) == "dqn", "imitation",
-         f"{cfg.imitation!r} needs the dqn learner (--agent beyond-idm, or dqn)"),
+        (cfg.imitation == "none" or head(cfg.agent) == "q", "imitation",
+         f"{cfg.imitation!r} needs an agent with a Q head (--agent dqfd-idm, or dqn)"),
         (cfg.imitation_weight >= 0, "imitation_weight", "must be >= 0"),
         (cfg.imitation_decay >= 0, "imitation_decay",
          "must be >= 0 updates (0 keeps the imitation weight constant)"),
@@ -281,8 +252,8 @@ def _check(cfg: Config) -> None:
          "filters the inverse model's labels: it needs --imitation idm (--agent dqfd-idm)"),
         (cfg.phi_norm in PHI_NORMS, "phi_norm", f"must be one of {PHI_NORMS}"),
         (cfg.shaping in SHAPINGS, "shaping", f"must be one of {SHAPINGS}"),
-        (cfg.shaping == "none" or learner_agent(cfg.agent) == "dqn", "shaping",
-         f"{cfg.shaping!r} needs the dqn learner (--agent beyond-disc, or dqn)"),
+        (cfg.shaping == "none" or head(cfg.agent) == "q", "shaping",
+         f"{cfg.shaping!r} needs an agent with a Q head (--agent beyond-disc, or dqn)"),
         (cfg.shaping_weight >= 0, "shaping_weight", "must be >= 0"),
         (cfg.huber_delta is None or cfg.huber_delta > 0, "huber_delta",
          "must be > 0 (or None for the squared loss)"),

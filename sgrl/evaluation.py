@@ -193,7 +193,7 @@ def evaluate_trained(trained, episodes: int, *, which: str = "best",
         out = {}
         for keep in keeps:
             memory = trained_memory
-            if trained.lcfg.agent == "ours" and keep < 1:
+            if "memory" in L.needs(trained.lcfg) and keep < 1:
                 memory = memory.replace(mask=dropout_mask(np.asarray(memory.mask), seeds, keep))
             out[keep] = evaluator.run(params, memory, episodes, epsilon)
         return out
@@ -287,7 +287,7 @@ def memory_dropout(run_dir: str | os.PathLike, episodes: int = 100,
     cached = read_json(path)
     if is_current(cached, trained, **settings):
         return cached
-    if trained.lcfg.agent != "ours":
+    if "memory" not in L.needs(trained.lcfg):
         raise ValueError(f"{run_dir} is a {trained.cfg.agent} run: it has no memory to drop")
     start = time.perf_counter()
     seeds = [trained.cfg.seed + i for i in range(trained.cfg.seeds)]

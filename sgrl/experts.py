@@ -27,7 +27,7 @@ from rich.progress import (
 )
 
 from sgrl.datasets import FRAME_SHAPE, Dataset, save
-from sgrl.learner import make_act
+from sgrl.learner import make_act, needs
 from sgrl.runs import RunError, load_trained
 
 DEFAULT_EPSILON = 0.05
@@ -301,7 +301,7 @@ class TrainedPolicy:
         self.params = pick(trained.best_params)
         best = trained.best_memory  # (its cache encoded by the best parameters)
         self.memory = (best.replace(mask=best.mask[index], cache=best.cache[index])
-                       if trained.lcfg.agent == "ours" else None)
+                       if "memory" in needs(trained.lcfg) else None)
         act = make_act(trained.lcfg)
         # Greedy acting draws nothing, but `act` takes a key: it is made inside jit from
         # the step counter, so no key is ever passed in twice (the key-reuse check).

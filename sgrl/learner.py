@@ -1,4 +1,4 @@
-"""The learner as pure functions: ``init``, ``make_update``, ``make_act`` for ours / dqn / lfd.
+"""The learner as pure functions: ``init``, ``make_update``, ``make_act``, for each head.
 
 Seeds are a vmap away (every leaf of ``TrainState`` gets a leading ``[S]``)::
 
@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sgrl import losses, networks, subgoals
+from sgrl import agents, losses, networks, subgoals
+from sgrl.agents import HEADS
 from sgrl.choices import (
     GUIDANCE_SCALES,
     GUIDANCE_SPACES,
@@ -50,7 +51,6 @@ from sgrl.choices import (
 from sgrl.networks import Discriminator, DQNHead, Encoder, FactorizedQ, InverseDynamics, PolicyHead
 from sgrl.subgoals import Memory
 
-AGENTS = ("ours", "dqn", "lfd")
 METRICS = ("loss", "td_loss", "tpg_loss", "bc_loss", "q_mean", "target_mean",
            "g_norm", "g_zero_frac", "grad_norm", "idm_loss", "idm_acc", "margin_loss",
            "imitation_scale", "imitation_kept", "idm_kappa", "phi_dead_frac", "disc_loss",
@@ -132,11 +132,13 @@ class Backend:
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig(Method):
     """Static settings of the learner (hashable: safe to close over in jit): the method's
-    choices (``sgrl.choices.Method``), the agent and its action count, the task's learning rate and
+    choices (``sgrl.choices.Method``), the head and its action count, the task's learning rate and
     target period, and the backend's choices (how the same function is computed)."""
 
-    agent: str = "ours"
-    """"ours" (sub-goals + factorized Q + TPG), "dqn" (same φ, Q = Wφ + b) or "lfd" (BC)."""
+    head: str = "factorized"
+    """The learner's head (``sgrl.agents.HEADS``): "factorized" (sub-goals, Q(s, a, g),
+    TPG: the paper's `ours`), "q" (Q = Wφ + b: `dqn`, and the imitation and shaping the
+    method choices add) or "policy" (behaviour cloning: `lfd`)."""
     num_actions: int = 4
     """A, including the no-op."""
     lr: float = 1e-3
@@ -189,13 +191,11 @@ def encoder(cfg: LearnerConfig, part: str = "update") -> Encoder:
 
 
 def _head(cfg: LearnerConfig):
-    if cfg.agent == "ours":
-        return FactorizedQ(cfg.num_actions, cfg.value_dim)
-    if cfg.agent == "dqn":
-        return DQNHead(cfg.num_actions)
-    if cfg.agent == "lfd":
-        return PolicyHead(cfg.num_actions)
-    raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
+    heads = {"factorized": lambda: FactorizedQ(cfg.num_actions, cfg.value_dim),
+             "q": lambda: DQNHead(cfg.num_actions), "policy": lambda: PolicyHead(cfg.num_actions)}
+    if cfg.head not in heads:
+        raise ValueError(f"head must be one of {HEADS}, got {cfg.head!r}")
+    return heads[cfg.head]()
 
 
 def optimizer(cfg: LearnerConfig) -> optax.GradientTransformation:
@@ -212,19 +212,20 @@ def init(key: jax.Array, cfg: LearnerConfig, obs_shape=(80, 80, 1)) -> TrainStat
       obs_shape: (h, w, 1) of one observation.
 
     Returns:
-      A TrainState; params are {"encoder", "q"} (dqn), plus "extractor" (ours),
-      or {"encoder", "policy"} (lfd).
+      A TrainState; params are {"encoder", "q"} (head "q"), plus "extractor" (head
+      "factorized"), or {"encoder", "policy"} (head "policy"); plus "idm", "gate" and
+      "disc" where the method choices add them.
     """
     key, k_enc, k_head, k_ext = jax.random.split(key, 4)
     params = {"encoder": encoder(cfg).init(k_enc, jnp.zeros((1, *obs_shape), jnp.uint8))}
     phi = jnp.zeros((1, cfg.hidden))
     head = _head(cfg)
-    if cfg.agent == "ours":
+    if cfg.head == "factorized":
         params["q"] = head.init(k_head, phi, jnp.zeros((1, cfg.value_dim)))
         params["extractor"] = subgoals.init_extractor(
             k_ext, cfg.hidden, cfg.key_dim, cfg.value_dim)
     else:
-        params["q" if cfg.agent == "dqn" else "policy"] = head.init(k_head, phi)
+        params["q" if cfg.head == "q" else "policy"] = head.init(k_head, phi)
     if cfg.imitation == "idm":  # (dqn has no extractor: k_ext is free; dqn's init unchanged)
         frame = jnp.zeros((1, *obs_shape), jnp.uint8)
         first = jnp.zeros((1, *obs_shape[:-1], obs_shape[-1] * (cfg.idm_frames - 1)), jnp.uint8)
@@ -312,46 +313,92 @@ def _ours_forward(params, state: TrainState, batch: Batch, memory: Memory, cfg: 
     return dict(q_t=q_t, target=target, ret=ret, d_t=d_t, g_t=g_t, aux=aux, phi_t=phi_t)
 
 
-def _ours_loss(params, state: TrainState, batch: Batch, memory: Memory, cfg: LearnerConfig):
-    f = _ours_forward(params, state, batch, memory, cfg)
-    q_t, target, g_t, aux = f["q_t"], f["target"], f["g_t"], f["aux"]
-    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
-    tpg = jax.vmap(losses.tpg_loss, (0, 0, 0, None))(f["d_t"], g_t, f["ret"], cfg.eps)
-    if cfg.subgoal == "constant":
-        tpg = jnp.zeros_like(tpg)
-    loss = jnp.mean(td) + state.hparams["tpg_weight"] * jnp.mean(tpg)
-    return loss, _metrics(loss=loss, td_loss=jnp.mean(td), tpg_loss=jnp.mean(tpg),
-                          q_mean=jnp.mean(q_t), target_mean=jnp.mean(target),
-                          g_norm=jnp.mean(aux["g_norm"]),
-                          g_zero_frac=jnp.mean(aux["g_norm"] == 0.0),
-                          phi_dead_frac=dead_fraction(f["phi_t"]))
-
-
-def _dqn_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
+def _q_forward(params, state: TrainState, batch: Batch, memory: Memory | None,
+               cfg: LearnerConfig):
+    """What the Q head's terms read: Q(s_t), the n-step target (shaped by the
+    discriminator's potential with ``shaping = "disc"``: its loss and diagnostics under
+    "disc"), φ(s_t)."""
     enc, head, tp = encoder(cfg), _head(cfg), state.target_params
     phi_t = enc.apply(params["encoder"], batch.obs)
     q_t = head.apply(params["q"], phi_t)  # [B, A]
     q_tpn = head.apply(tp["q"], enc.apply(tp["encoder"], batch.obs_tpn))
     target = _targets(cfg, state.hparams, batch, q_tpn, 0.0)  # no guidance for DQN
-    extra = {}
+    out = dict(q_t=q_t, target=target, phi_t=phi_t)
     if cfg.shaping == "disc":
-        shaping, extra = _disc_shaping(params, state, batch, memory, cfg)
-        target = target + cfg.shaping_weight * shaping
-    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(q_t, batch.action, target, cfg.huber_delta)
-    loss = jnp.mean(td) + extra.get("disc_loss", 0.0)
-    if cfg.imitation == "idm":
-        q_a = jnp.take_along_axis(q_t, batch.action[:, None], -1)[:, 0]
-        scale = imitation_scale(cfg, target - q_a)
-        imitation = _idm_imitation(params, state, batch, memory, cfg, scale)
-        weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
-        if cfg.imitation_trust == "kappa":
-            weight = weight * imitation["idm_kappa"]
-        loss = (loss + imitation["idm_loss"] + imitation.get("bc_loss", 0.0)
-                + weight * scale * imitation["margin_loss"])
-        extra.update(imitation, imitation_scale=scale)
-    return loss, _metrics(loss=loss, td_loss=jnp.mean(td), q_mean=jnp.mean(q_t),
-                          target_mean=jnp.mean(target), phi_dead_frac=dead_fraction(phi_t),
-                          **extra)
+        shaping, out["disc"] = _disc_shaping(params, state, batch, memory, cfg)
+        out["target"] = target + cfg.shaping_weight * shaping
+    return out
+
+
+def _policy_forward(params, state, batch: Batch, memory, cfg: LearnerConfig):
+    """What behaviour cloning reads: the policy's logits on s_t and φ(s_t)."""
+    del state, memory
+    phi = encoder(cfg).apply(params["encoder"], batch.obs)
+    return dict(logits=_head(cfg).apply(params["policy"], phi), phi_t=phi)
+
+
+def _td_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    td = jax.vmap(losses.td_loss, (0, 0, 0, None))(f["q_t"], batch.action, f["target"],
+                                                  cfg.huber_delta)
+    return jnp.mean(td), dict(td_loss=jnp.mean(td), q_mean=jnp.mean(f["q_t"]),
+                              target_mean=jnp.mean(f["target"]))
+
+
+def _tpg_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    tpg = jax.vmap(losses.tpg_loss, (0, 0, 0, None))(f["d_t"], f["g_t"], f["ret"], cfg.eps)
+    if cfg.subgoal == "constant":
+        tpg = jnp.zeros_like(tpg)
+    g_norm = f["aux"]["g_norm"]
+    return state.hparams["tpg_weight"] * jnp.mean(tpg), dict(
+        tpg_loss=jnp.mean(tpg), g_norm=jnp.mean(g_norm), g_zero_frac=jnp.mean(g_norm == 0.0))
+
+
+def _bc_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    loss = jnp.mean(jax.vmap(losses.bc_loss)(f["logits"], batch.action))
+    return loss, dict(bc_loss=loss)
+
+
+def _disc_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    return f["disc"]["disc_loss"], f["disc"]
+
+
+def _idm_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    """The inverse model's loss; it also labels the expert states for the "gate" and
+    "margin" terms (``_idm_imitation``), which read its results from ``f``."""
+    q_a = jnp.take_along_axis(f["q_t"], batch.action[:, None], -1)[:, 0]
+    f["imitation_scale"] = scale = imitation_scale(cfg, f["target"] - q_a)
+    f["imitation"] = imitation = _idm_imitation(params, state, batch, memory, cfg, scale)
+    return imitation["idm_loss"], dict(imitation, imitation_scale=scale)
+
+
+def _gate_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    return f["imitation"]["bc_loss"], {}
+
+
+def _margin_term(params, state, batch: Batch, memory, cfg: LearnerConfig, f: dict):
+    weight = cfg.imitation_weight * imitation_decay(cfg, state.step)
+    if cfg.imitation_trust == "kappa":
+        weight = weight * f["imitation"]["idm_kappa"]
+    return weight * f["imitation_scale"] * f["imitation"]["margin_loss"], {}
+
+
+_FORWARDS = {"factorized": _ours_forward, "q": _q_forward, "policy": _policy_forward}
+"""Per head: ``forward(params, state, batch, memory, cfg) -> dict`` that its terms read."""
+TERMS = {"td": _td_term, "tpg": _tpg_term, "bc": _bc_term, "disc": _disc_term,
+         "idm": _idm_term, "gate": _gate_term, "margin": _margin_term}
+"""Each loss term (``sgrl.agents.loss_terms`` names them): ``term(params, state, batch,
+memory, cfg, f) -> (its part of the loss f32[], metrics)``, ``f`` the head's forward. The
+loss is their sum, in ``loss_terms``' order."""
+
+
+def _loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
+    f = _FORWARDS[cfg.head](params, state, batch, memory, cfg)
+    loss, metrics = None, {}
+    for name in agents.loss_terms(cfg.head, cfg):
+        part, m = TERMS[name](params, state, batch, memory, cfg, f)
+        loss = part if loss is None else loss + part
+        metrics.update(m)
+    return loss, _metrics(loss=loss, phi_dead_frac=dead_fraction(f["phi_t"]), **metrics)
 
 
 def _disc(cfg: LearnerConfig) -> Discriminator:
@@ -511,38 +558,27 @@ def imitation_kept(probs: jax.Array, label: jax.Array, gate: float) -> jax.Array
     return (jnp.max(others, -1) < gate).astype(jnp.float32)
 
 
-def _lfd_loss(params, state: TrainState, batch: Batch, memory, cfg: LearnerConfig):
-    del state, memory
-    phi = encoder(cfg).apply(params["encoder"], batch.obs)
-    logits = _head(cfg).apply(params["policy"], phi)
-    loss = jnp.mean(jax.vmap(losses.bc_loss)(logits, batch.action))
-    return loss, _metrics(loss=loss, bc_loss=loss, phi_dead_frac=dead_fraction(phi))
-
-
-_LOSSES = {"ours": _ours_loss, "dqn": _dqn_loss, "lfd": _lfd_loss}
-
-
 def make_loss(cfg: LearnerConfig):
-    """Returns ``loss(params, state, batch, memory) -> (loss f32[], metrics)`` for cfg.agent.
+    """Returns ``loss(params, state, batch, memory) -> (loss f32[], metrics)`` for cfg.head.
 
     Its metrics "td_loss", "tpg_loss", "bc_loss" are differentiable, so the
     gradient routing of each loss can be inspected on its own.
     """
-    if cfg.agent not in AGENTS:
-        raise ValueError(f"agent must be one of {AGENTS}, got {cfg.agent!r}")
-    if cfg.imitation not in IMITATIONS or (cfg.imitation != "none" and cfg.agent != "dqn"):
-        raise ValueError(f"imitation must be one of {IMITATIONS}, and 'idm' needs the dqn "
-                         f"learner; got {cfg.imitation!r} with {cfg.agent!r}")
-    if cfg.shaping not in SHAPINGS or (cfg.shaping != "none" and cfg.agent != "dqn"):
-        raise ValueError(f"shaping must be one of {SHAPINGS}, and 'disc' needs the dqn "
-                         f"learner; got {cfg.shaping!r} with {cfg.agent!r}")
+    if cfg.head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {cfg.head!r}")
+    if cfg.imitation not in IMITATIONS or (cfg.imitation != "none" and cfg.head != "q"):
+        raise ValueError(f"imitation must be one of {IMITATIONS}, and 'idm' needs the "
+                         f"head 'q'; got {cfg.imitation!r} with {cfg.head!r}")
+    if cfg.shaping not in SHAPINGS or (cfg.shaping != "none" and cfg.head != "q"):
+        raise ValueError(f"shaping must be one of {SHAPINGS}, and 'disc' needs the head "
+                         f"'q'; got {cfg.shaping!r} with {cfg.head!r}")
     if cfg.imitation_trust not in IMITATION_TRUSTS:
         raise ValueError(f"imitation_trust must be one of {IMITATION_TRUSTS}, "
                          f"got {cfg.imitation_trust!r}")
     if 0 < cfg.imitation_gate <= 1 / cfg.num_actions:
         raise ValueError(f"imitation_gate must exceed 1/num_actions = {1 / cfg.num_actions:.3g}"
                          f" (a uniform μ would leave every state out); got {cfg.imitation_gate}")
-    return partial(_LOSSES[cfg.agent], cfg=cfg)
+    return partial(_loss, cfg=cfg)
 
 
 DIAGNOSTICS = ("alpha_entropy", "g_spread", "pairs_unique_frac", "guidance_share",
@@ -566,12 +602,12 @@ def make_diagnostics(cfg: LearnerConfig):
         hp, zeros = state.hparams, jnp.zeros((batch.rewards.shape[0], cfg.num_actions))
         task = jnp.abs(_targets(cfg, hp, batch, zeros, 0.0))
         guide = jnp.abs(_targets(cfg, hp, batch._replace(rewards=jnp.zeros_like(batch.rewards)),
-                                 zeros, guidance_weight(cfg, hp, batch) if cfg.agent == "ours"
+                                 zeros, guidance_weight(cfg, hp, batch) if cfg.head == "factorized"
                                  else 0.0))
         out = dict.fromkeys(DIAGNOSTICS, jnp.float32(0.0))
         out["guidance_share"] = jnp.mean(guide) / jnp.maximum(
             jnp.mean(task) + jnp.mean(guide), 1e-12)
-        if cfg.agent == "ours":
+        if cfg.head == "factorized":
             f = _ours_forward(state.params, state, batch, memory, cfg)
             w, g, idx = f["aux"]["weights"], f["g_t"], f["aux"]["idx"]
             out["alpha_entropy"] = jnp.mean(-jnp.sum(jnp.where(w > 0, w * jnp.log(
@@ -596,6 +632,12 @@ def make_chosen(cfg: LearnerConfig):
             phi, obs)
 
     return chosen
+
+
+def needs(cfg: LearnerConfig) -> frozenset[str]:
+    """What the learner of ``cfg`` needs (``sgrl.agents.needs``: "memory" is the expert
+    memory with its φ cache, which only the factorized head reads)."""
+    return agents.needs(cfg.head, cfg)
 
 
 def make_update(cfg: LearnerConfig):
@@ -639,17 +681,17 @@ def make_act(cfg: LearnerConfig):
     def act(params, memory: Memory | None, obs: jax.Array, key: jax.Array, epsilon):
         phi = enc.apply(params["encoder"], obs[None])[0]  # [H]
         g = jnp.zeros((cfg.value_dim,), jnp.float32)
-        if cfg.agent == "ours":
+        if cfg.head == "factorized":
             g, _ = subgoal(cfg, params["extractor"], phi, memory, obs)
             q = head.apply(params["q"], phi[None], g[None])[0]
         else:
-            q = head.apply(params["q" if cfg.agent == "dqn" else "policy"], phi[None])[0]
+            q = head.apply(params["q" if cfg.head == "q" else "policy"], phi[None])[0]
         k_explore, k_action = jax.random.split(key)
         explore = jax.random.uniform(k_explore) < epsilon
         random_action = jax.random.randint(k_action, (), 0, cfg.num_actions)
         action = jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32)
         aux = {"phi": phi, "g": g, "q": q, "guide_x": phi, "guide_g": g}
-        if guide == "pixels" and cfg.agent == "ours":
+        if guide == "pixels" and cfg.head == "factorized":
             aux["guide_x"] = subgoals.pixel_query(memory, obs)
             aux["guide_g"] = subgoals.pixel_subgoal(memory, obs, cfg.top_k, cfg.eps,
                                                     cfg.backend.top_k)
@@ -695,7 +737,7 @@ def make_guide_state(cfg: LearnerConfig):
     enc, guide = encoder(cfg, "act"), _guide_space(cfg)
 
     def guide_state(params, memory: Memory | None, obs: jax.Array) -> jax.Array:
-        if guide == "pixels" and cfg.agent == "ours":
+        if guide == "pixels" and cfg.head == "factorized":
             return subgoals.pixel_query(memory, obs)
         return enc.apply(params["encoder"], obs[None])[0]
 

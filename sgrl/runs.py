@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgrl import datasets, kernels, seeding, subgoals
+from sgrl import agents, datasets, kernels, seeding, subgoals
 from sgrl import learner as L
 from sgrl.checkpoint import Checkpointer
 from sgrl.choices import Method
-from sgrl.config import Config, ConfigError, learner_agent
+from sgrl.config import Config, ConfigError, head
 from sgrl.replay import Replay
 from sgrl.tasks import get_task
 
@@ -56,7 +56,7 @@ def learner_config(cfg: Config, num_actions: int) -> L.LearnerConfig:
         raise ConfigError(f"--imitation-gate {cfg.imitation_gate} must exceed 1/{num_actions}, "
                           f"one over {cfg.task}'s action count (a uniform cloning head would "
                           "leave every expert state out); pass a larger gate, or 0 for none")
-    return L.LearnerConfig(agent=learner_agent(cfg.agent), num_actions=num_actions,
+    return L.LearnerConfig(head=head(cfg.agent), num_actions=num_actions,
                            backend=kernels_backend(cfg),
                            **{name: getattr(cfg, name) for name in LEARNER_FIELDS})
 
@@ -87,13 +87,16 @@ def load_replay(run_dir: str | os.PathLike, trained: Trained) -> dict[str, np.nd
 
 
 def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndarray | None]:
-    """The [S]-seeded expert memory, and the expert's actions for `lfd` (else None).
+    """The [S]-seeded expert memory, and the expert's actions where the agent needs them
+    (behaviour cloning; else None).
 
-    `dqn` reads no expert data (unless `imitation` or `shaping` asks for the expert's
-    states): it gets a one-pair, fully masked memory.
+    An agent that needs no expert states (`dqn`, unless `imitation` or `shaping` asks
+    for them; `sgrl.agents.needs`) reads no expert data: it gets a one-pair, fully masked
+    memory.
     """
     S = len(seeds)
-    if learner_agent(cfg.agent) == "dqn" and cfg.imitation == "none" and cfg.shaping == "none":
+    need = agents.needs(head(cfg.agent), cfg)
+    if "expert_states" not in need:
         memory = subgoals.make_memory(np.zeros((1, 80, 80, 1), np.uint8), np.zeros((1, 2)),
                                       mask=np.zeros(1, bool), hidden=cfg.hidden)
         return subgoals.broadcast_seeds(memory, S), None
@@ -113,7 +116,7 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
         keep = np.stack([seeding.rng(s, seeding.DROP_PAIRS)
                          .random(len(states.pairs)) < cfg.memory_keep for s in seeds])
         memory = memory.replace(mask=memory.mask & keep)
-    actions = datasets.load_actions(cfg.expert) if cfg.agent == "lfd" else None
+    actions = datasets.load_actions(cfg.expert) if "expert_actions" in need else None
     return memory, actions
 
 
@@ -190,7 +193,7 @@ def load_trained(run_dir: str | os.PathLike) -> Trained:
     hosts = host.get("processes", [host])  # (one record per process that trained it)
     memory = memory.replace(cache=item["cache"], mask=item["mask"])
     best_memory = memory
-    if lcfg.agent == "ours":
+    if "memory" in L.needs(lcfg):
         refresh = jax.jit(make_refresh_seeds(lcfg), compiler_options=L.compiler_options("refresh"))
         best_memory = refresh(item["best_params"], memory)
     return Trained(cfg=cfg, lcfg=lcfg, params=item["train"].params,

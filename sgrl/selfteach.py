@@ -84,14 +84,15 @@ def q_values(lcfg: L.LearnerConfig, params, memory: subgoals.Memory | None,
              obs: jax.Array) -> jax.Array:
     """Q(s, ·, g(s)) of one seed (ours) or Q(s, ·) (dqn): f32[B, A] for obs u8[B, h, w, 1]."""
     phi = L.encoder(lcfg, "act").apply(params["encoder"], obs)  # [B, H]
-    if lcfg.agent == "ours":
+    if lcfg.head == "factorized":
         # g as the agent computes it (its similarity, its subgoal choice): L.subgoal.
         extract = jax.vmap(lambda p, o: L.subgoal(lcfg, params["extractor"], p, memory, o)[0])
         return FactorizedQ(lcfg.num_actions, lcfg.value_dim).apply(params["q"], phi,
                                                                     extract(phi, obs))
-    if lcfg.agent == "dqn":
+    if lcfg.head == "q":
         return DQNHead(lcfg.num_actions).apply(params["q"], phi)
-    raise ValueError(f"self-teaching needs a Q function (ours or dqn), not {lcfg.agent!r}")
+    raise ValueError(f"self-teaching needs a Q function (head factorized or q), not "
+                     f"{lcfg.head!r}")
 
 
 def make_label(lcfg: L.LearnerConfig, batch_size: int = 256):

@@ -134,7 +134,7 @@ class Learner:
     def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory,
                  mesh: parallel.SeedMesh):
         axes = subgoals.seed_axes(memory)
-        self.uses_memory = lcfg.agent == "ours"
+        self.uses_memory = "memory" in L.needs(lcfg)
         update = jax.vmap(_finite_or_unchanged(L.make_update(lcfg)), in_axes=(0, 0, axes))
         self.update = jax.jit(mesh.shard_map(update, (0, 0, axes), 0), donate_argnums=0,
                               compiler_options=L.compiler_options("update"))

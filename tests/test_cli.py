@@ -1,5 +1,6 @@
 """The command line: bad input gets a clear message and status 2, before anything is written."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -206,22 +207,39 @@ def test_a_config_is_resolved_and_checked_without_importing_jax(tmp_path):
     assert not run.exists()
 
 
-def test_an_agent_is_one_entry_of_the_agent_table():
-    """Each agent's learner and fixed fields come from config.AGENT_TABLE alone."""
-    from sgrl.config import AGENT_TABLE, AGENTS, learner_agent
+def test_an_agent_is_one_entry_of_the_registry():
+    """Each agent's head and fixed fields come from its registry entry alone; what it
+    sums and needs follows from its head and its resolved choices."""
+    from sgrl import agents
+    from sgrl.config import AGENTS, head
 
-    assert AGENTS == tuple(AGENT_TABLE)
-    for agent, (learner_name, fixed) in AGENT_TABLE.items():
-        cfg = resolve(Config(agent=agent, beta=0.3))
-        assert learner_agent(agent) == learner_name
-        assert all(getattr(cfg, k) == v for k, v in fixed.items()), agent
+    assert AGENTS == tuple(agents.REGISTRY) and len(set(AGENTS)) == len(AGENTS)
+    for name, entry in agents.REGISTRY.items():
+        cfg = resolve(Config(agent=name, beta=0.3))
+        assert head(name) == entry.head and entry.summary, name
+        assert all(getattr(cfg, k) == v for k, v in entry.overrides.items()), name
+        terms, need = agents.loss_terms(entry.head, cfg), agents.needs(entry.head, cfg)
+        assert terms[0] in ("td", "bc") and set(need) <= set(agents.NEEDS), name
+    dqfd = resolve(Config(agent="dqfd-idm"))
+    assert agents.loss_terms("q", dqfd) == ("td", "idm", "margin")
+    assert agents.needs("q", dqfd) == {"expert_states", "inverse_model"}
+    assert agents.needs("q", resolve(Config(agent="dqn"))) == frozenset()
+    assert agents.needs("factorized", resolve(Config(agent="ours"))) >= {"memory"}
+    assert agents.needs("policy", resolve(Config(agent="lfd"))) >= {"expert_actions"}
+    # An arm of the study is an agent: its config is the base's plus its own fields.
+    frozen = resolve(Config(agent="ours-frozen"))
+    assert frozen.tpg_weight == 0.0 and frozen.agent == "ours-frozen"
+    assert dataclasses.replace(frozen, agent="ours", tpg_weight=1.0, run_dir="") == \
+        dataclasses.replace(resolve(Config(agent="ours")), run_dir="")
     assert resolve(Config(agent="beyond-pixels")).similarity == "pixels"
     assert resolve(Config(agent="ours", beta=0.3)).beta == 0.3
     assert resolve(Config(agent="beyond-idm")).imitation == "idm"
-    with pytest.raises(ConfigError, match="--imitation 'idm' needs the dqn learner"):
+    with pytest.raises(ConfigError, match="--imitation 'idm' needs an agent with a Q head"):
         resolve(Config(agent="ours", imitation="idm"))
     assert resolve(Config(agent="beyond-disc")).shaping == "disc"
-    with pytest.raises(ConfigError, match="--shaping 'disc' needs the dqn learner"):
+    with pytest.raises(ConfigError, match="--shaping 'disc' needs an agent with a Q head"):
         resolve(Config(agent="ours-no-guidance", shaping="disc"))
+    with pytest.raises(ConfigError, match="unknown agent 'nosuch'; choose one of ours, dqn"):
+        resolve(Config(agent="nosuch"))
     with pytest.raises(ConfigError, match="--shaping-weight must be >= 0"):
         resolve(Config(agent="beyond-disc", shaping_weight=-1.0))

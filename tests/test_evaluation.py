@@ -39,7 +39,7 @@ def test_dropout_evaluation_does_not_recompile():
     from sgrl import envs
 
     S, A = 2, 4
-    lcfg = L.LearnerConfig(agent="ours", num_actions=A)
+    lcfg = L.LearnerConfig(head="factorized", num_actions=A)
     params = jax.vmap(lambda k: L.init(k, lcfg))(jax.random.split(jax.random.key(0), S)).params
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (41, 80, 80, 1), dtype=np.uint8)
@@ -94,7 +94,7 @@ def test_a_run_directory_without_checkpoints_is_refused_and_left_as_it_was(tmp_p
     unit = Path(__file__).parents[1] / "results/study/defend_center/dqn/seed0"
     shutil.copy(unit / "config.json", tmp_path / "config.json")
     cfg, lcfg = load_config(tmp_path)
-    assert (cfg.task, lcfg.agent, lcfg.num_actions) == ("defend_center", "dqn", 4)
+    assert (cfg.task, lcfg.head, lcfg.num_actions) == ("defend_center", "q", 4)
     with pytest.raises(RunError, match="has no checkpoint yet"):
         load_trained(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]

@@ -10,7 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # docs/interfaces.md's layers as one order: a module imports only modules before it.
 # A package's __init__ is its own name ("kernels"), its modules are "kernels.native" etc.
-ORDER = ("tasks", "choices", "seeding", "allocator", "reaper", "checkpoint", "logs",
+ORDER = ("tasks", "choices", "agents", "seeding", "allocator", "reaper", "checkpoint", "logs",
          "networks", "subgoals", "losses", "learner",
          "kernels.native", "kernels.convs", "kernels", "kernels.__main__", "config",
          "datasets", "envs", "scripted", "actors", "replay", "parallel",

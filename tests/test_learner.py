@@ -16,7 +16,7 @@ from sgrl.learner import Batch, LearnerConfig
 SHAPE = (16, 16, 1)  # small frames keep compiles short; the layers are the paper's
 B, N_STEP, A = 8, 3, 3
 # On the backend the trainer uses (sgrl.kernels.backend("auto")).
-CFG = LearnerConfig(agent="ours", num_actions=A, n_step=N_STEP, target_period=2,
+CFG = LearnerConfig(head="factorized", num_actions=A, n_step=N_STEP, target_period=2,
                    backend=kernels.backend())
 init = jax.jit(learner.init, static_argnums=(1, 2))
 
@@ -227,15 +227,15 @@ def test_target_network_synced_by_period(memory, jit_update):
     chex.assert_trees_all_close(s2.target_params, s2.params)
 
 
-@pytest.mark.parametrize("agent", ["dqn", "lfd"])
-def test_baselines_update(agent):
-    cfg = LearnerConfig(agent=agent, num_actions=A, n_step=N_STEP)
+@pytest.mark.parametrize("head", ["q", "policy"])
+def test_baselines_update(head):
+    cfg = LearnerConfig(head=head, num_actions=A, n_step=N_STEP)
     state = init(jax.random.key(7), cfg, SHAPE)
     new, metrics = jax.jit(learner.make_update(cfg))(state, make_batch(np.random.default_rng(7)))
     assert set(metrics) == set(learner.METRICS)
     chex.assert_tree_all_finite((new.params, metrics))
     assert "extractor" not in new.params
-    assert float(metrics["td_loss" if agent == "dqn" else "bc_loss"]) > 0
+    assert float(metrics["td_loss" if head == "q" else "bc_loss"]) > 0
 
 
 def test_act_and_guidance_reward(memory):
@@ -251,7 +251,7 @@ def test_act_and_guidance_reward(memory):
     _, aux_t = act(state.params, memory, obs[1], jax.random.key(11), 0.0)
     r = learner.guidance_reward(state.params, aux["phi"], aux_t["phi"], aux["g"])
     assert -1.0 <= float(r) <= 1.0
-    dqn = LearnerConfig(agent="dqn", num_actions=A)
+    dqn = LearnerConfig(head="q", num_actions=A)
     dqn_params = init(jax.random.key(12), dqn, SHAPE).params
     _, dqn_aux = jax.jit(learner.make_act(dqn))(dqn_params, None, obs[0], jax.random.key(13), 0.)
     chex.assert_trees_all_close(dqn_aux["g"], jnp.zeros(8))
@@ -394,7 +394,7 @@ def test_pixel_similarity_chooses_the_expert_states_nearest_the_frame(memory):
                          5, similarity="pixels", obs=jnp.asarray(frames[0]))
 
 
-IDM = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
+IDM = LearnerConfig(head="q", num_actions=A, n_step=N_STEP, target_period=2,
                     imitation="idm", backend=kernels.backend())
 
 
@@ -681,7 +681,7 @@ def test_learning_check_three_frames_read_an_action_that_shows_late(frames, bala
         assert float(metrics["idm_acc"]) < 0.6, "two frames cannot see a_t"
 
 
-DISC = LearnerConfig(agent="dqn", num_actions=A, n_step=N_STEP, target_period=2,
+DISC = LearnerConfig(head="q", num_actions=A, n_step=N_STEP, target_period=2,
                      shaping="disc", backend=kernels.backend())
 
 

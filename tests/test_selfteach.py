@@ -23,7 +23,7 @@ def _stripes(rng, S, M):
 
 
 def _teacher(S):
-    lcfg = L.LearnerConfig(agent="ours", num_actions=A)
+    lcfg = L.LearnerConfig(head="factorized", num_actions=A)
     params = jax.vmap(lambda k: L.init(k, lcfg, (HW, HW, 1)))(
         jax.random.split(jax.random.key(0), S)).params
     frames = np.random.default_rng(1).integers(0, 256, (33, HW, HW, 1), dtype=np.uint8)

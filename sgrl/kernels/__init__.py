@@ -14,7 +14,7 @@ builds them:
 ``backend(name)`` is the one choice a caller makes::
 
     from sgrl import kernels, learner
-    cfg = learner.LearnerConfig(agent="dqn", backend=kernels.backend())  # "auto"
+    cfg = learner.LearnerConfig(head="q", backend=kernels.backend())  # "auto"
 
 The trainer resolves ``Config.kernels`` the same way (``sgrl.runs.learner_config``).
 Every backend computes the same function; they differ in rounding (sums in another
