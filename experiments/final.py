@@ -3,9 +3,9 @@
 
     python -m experiments.final            # or: make final-report
 
-**The protocol** (docs/method.md, "The final test"), fixed in ``FREEZE`` before any final
-unit runs; the commit that fixes it is ``frozen_commit``, written to
-`results/final/frozen_commit` by the next commit:
+**The protocol** (docs/method.md, "Development and the final test"), fixed in
+``experiments.study_grid.FREEZE`` before any final unit runs; the commit that fixes it is
+``frozen_commit``, written to `results/final/frozen_commit` by the next commit:
 
 * **Units.** Seeds 100–109 (the study's stage `final`, which no other stage uses) of
   `dqn` and the method on all five tasks, 10 each; the secondary arms (``FREEZE``'s
@@ -39,16 +39,10 @@ from typing import Any
 import numpy as np
 import tyro
 
-from experiments import cli, stats
+from experiments import cli, stats, study_grid
 from experiments.report import ANCHORS, digits_of
 from experiments.study_grid import STAGES
 from sgrl.tasks import TASK_NAMES
-
-FREEZE: dict[str, Any] | None = None
-"""The frozen protocol, or None before the freeze: {"method": arm name, "secondary":
-(arm names), "predicted": {task: "faster" | "slower" | "not told apart"}, "alpha": 0.05}.
-Set once, in the commit that becomes ``frozen_commit``, and never changed after the first
-final unit runs: a change is a new freeze on new seeds (110–119)."""
 
 SEEDS = tuple(STAGES["final"])
 PRIMARY_N = 10
@@ -202,7 +196,7 @@ def _p(p) -> str:
 
 def markdown(report: dict[str, Any]) -> str:
     if report.get("freeze") is None:
-        return ("# The final test\n\nThe method is not frozen yet (`experiments.final.FREEZE` "
+        return ("# The final test\n\nThe method is not frozen yet (`experiments.study_grid.FREEZE` "
                 "is None): no final unit runs and no test is read before it is.\n")
     method = report["method"]
     out = [f"# The final test: `{method}` against `dqn`, seeds {SEEDS[0]}–{SEEDS[-1]}", "",
@@ -297,7 +291,7 @@ def plot(units: list[dict], method: str, out: Path) -> list[str]:
 
 
 def build(args: Args, freeze: dict[str, Any] | None = None) -> dict[str, Any]:
-    freeze = FREEZE if freeze is None else freeze
+    freeze = study_grid.FREEZE if freeze is None else freeze
     path = Path(args.frozen_commit_file)
     frozen = path.read_text().strip() if path.exists() else None
     if freeze is None:

@@ -226,14 +226,14 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
 
 def _check_final(arms) -> None:
     """The final stage's seeds run only the frozen grid's arms, and only after the freeze
-    (`experiments.final.FREEZE`)."""
-    from experiments import final
+    (`experiments.study_grid.FREEZE`)."""
+    from experiments.study_grid import FREEZE
 
-    if final.FREEZE is None:
+    if FREEZE is None:
         raise ConfigError("the final stage (seeds 100–109) runs only after the method's "
-                          "freeze: set experiments.final.FREEZE in a commit of its own first "
+                          "freeze: set experiments.study_grid.FREEZE in a commit of its own first "
                           "(docs/method.md, \"The final test\")")
-    allowed = ("dqn", final.FREEZE["method"], *final.FREEZE.get("secondary", ()))
+    allowed = ("dqn", FREEZE["method"], *FREEZE.get("secondary", ()))
     if extra := [a for a in arms if a not in allowed]:
         raise ConfigError(f"the final stage runs only the frozen arms ({', '.join(allowed)}); "
                           f"not {', '.join(extra)}")

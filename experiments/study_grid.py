@@ -84,7 +84,7 @@ from typing import Any
 # name -> (agent, Config overrides, what the arm tests). Defaults are the paper's reading.
 ARMS: dict[str, tuple[str, dict[str, Any], str]] = {
     "dqn": ("dqn", {}, "the baseline"),
-    "ours": ("ours", {}, "the method as DESIGN.md reads the paper"),
+    "ours": ("ours", {}, "the method as docs/design.md reads the paper"),
     "lfd": ("lfd", {}, "the paper's other baseline: DQN with the expert's states (Table 1)"),
     "ours-no-guidance": ("ours-no-guidance", {}, "β = 0: sub-goals in Q, no guidance reward"),
     "ours-half-data": ("ours-half-data", {}, "half of the expert's pairs (Table 1)"),
@@ -203,21 +203,22 @@ that ``SUCCESSOR_CANDIDATES``' rule chooses follows them."""
 PAPER_CANDIDATES = ("ours", "ours-beta0.05")
 """The paper's agent at the two values of β the study ran (the paper leaves β unstated);
 the one whose smaller screening t against `dqn` is larger fills the paper's rows of the
-tables (`ours` until both can be judged; docs/method.md, "Which `ours` fills the
-five-task table")."""
+tables (`ours` until both can be judged; results/study_notes_paper.md, "Which `ours` fills
+the five-task table")."""
 HALF_DATA = {"ours": "ours-half-data", "ours-beta0.05": "ours-beta0.05-half-data"}
 """Table 1's half-data row for each of ``PAPER_CANDIDATES``: the same β."""
 SUCCESSOR_CANDIDATES = ("beyond-idm3-balanced-td", "beyond-idm3-balanced-td-ln")
 """The configurations beyond the paper one of which the confirmation stage trains on both
-tasks; ``experiments.study_report.successor`` applies the rule (docs/method.md, "How the
-one successor is chosen") to the screening units."""
+tasks; ``experiments.study_report.successor`` applies the rule (results/study_notes_beyond.md, "How
+the one successor is chosen") to the screening units."""
 CHALLENGERS = ("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
                "beyond-disc", "beyond-idm3-balanced-td-ln-disc", "ours-beta0.05")
 """Configurations designed after the confirmation stage began, and one screening arm made
-a challenger by its first units (`ours-beta0.05`) (docs/method.md, "When the
-decay arm earns its own confirmation", "The gated arm, and when it earns its
-confirmation", "The discriminator arm, and when it earns its confirmation", "The
-successor with the discriminator's shaping" and "The paper's `ours` on defend_center"): screened
+a challenger by its first units (`ours-beta0.05`) (results/study_notes_challengers.md,
+"When the decay arm earns its own confirmation", "The gated arm, and when it earns its
+confirmation", "The discriminator arm, and when it earns its confirmation" and "The
+successor with the discriminator's shaping"; results/study_notes_paper.md, "The paper's
+`ours` on defend_center"): screened
 like every arm, and promoted to a confirmation on seeds 20–29 only if their smaller t
 beats the successor's."""
 SINGLE_TASK_TESTS = (
@@ -233,8 +234,13 @@ SINGLE_TASK_TESTS = (
 """(arm, task, against) tested on that one task's confirmation seeds 10–19 (n = 10/10),
 without the two-task requirement: faster or slower only where Welch's and the permutation
 p are both below 0.05 at the full n; ``experiments.study_report.single_task`` applies it.
-The first is docs/method.md's "The paper's method on defend_center alone"; the other
-seven are "The loop's confirmation on defend_center". Each was written down before any
+The first is results/study_notes_paper.md's "The paper's method on defend_center alone";
+the other seven are its "The loop's confirmation on defend_center". Each was written down before any
 of its units ran."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""
+FREEZE: dict | None = None
+"""The method's frozen final test (`experiments.final`), or None before the freeze:
+{"method": arm, "secondary": (arms), "predicted": {task: "faster" | "slower" | "not told
+apart"}, "alpha": 0.05}. Set once, in the commit that becomes ``frozen_commit``, and never
+changed after the first final unit runs: a change is a new freeze on new seeds (110–119)."""

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import final, stats
+from experiments import final, stats, study_grid
 from sgrl.tasks import TASK_NAMES
 
 FREEZE = {"method": "m", "secondary": ("dqn-ln",), "alpha": 0.05,
@@ -135,7 +135,7 @@ def test_final_json_has_the_issues_shape_and_rebuilds_the_markdown(tmp_path, mon
 
 
 def test_before_the_freeze_the_report_says_so(tmp_path, monkeypatch):
-    monkeypatch.setattr(final, "FREEZE", None)
+    monkeypatch.setattr(study_grid, "FREEZE", None)
     args = final.Args(results=str(tmp_path), out=str(tmp_path / "out"),
                       frozen_commit_file=str(tmp_path / "none"))
     final.write(args)
@@ -146,10 +146,10 @@ def test_before_the_freeze_the_report_says_so(tmp_path, monkeypatch):
 def test_the_final_stage_runs_only_after_the_freeze_and_only_its_arms(monkeypatch, capsys):
     from experiments import study
 
-    monkeypatch.setattr(final, "FREEZE", None)
+    monkeypatch.setattr(study_grid, "FREEZE", None)
     assert study.main(["run", "--stage", "final", "--arms", "dqn", "--tasks", "basic"]) == 2
     assert "only after the method's freeze" in capsys.readouterr().err
     assert study.main(["run", "--stage", "dev", "--seeds", "3,104", "--arms", "dqn"]) == 2
-    monkeypatch.setattr(final, "FREEZE", FREEZE)
+    monkeypatch.setattr(study_grid, "FREEZE", FREEZE)
     assert study.main(["run", "--stage", "final", "--arms", "ours", "--tasks", "basic"]) == 2
     assert "only the frozen arms" in capsys.readouterr().err
