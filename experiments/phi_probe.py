@@ -49,7 +49,7 @@ def main(args: Args) -> None:
     lrs = [float(v) for v in args.lrs.split(",")] if args.lrs else [trained.lcfg.lr]
     for norm in args.norms.split(","):
         for lr in lrs:
-            lcfg = dataclasses.replace(trained.lcfg, agent="dqn", imitation="none",
+            lcfg = dataclasses.replace(trained.lcfg, head="q", imitation="none",
                                        phi_norm=norm, lr=lr, backend=L.Backend())
             state = L.init(jax.random.key(args.seed), lcfg)
             update = jax.jit(L.make_update(lcfg))

@@ -129,7 +129,7 @@ class Evaluator:
     """Plays test episodes for S seeds with one jitted, vmapped act.
 
     Args:
-      lcfg: the learner config of the params to evaluate (agent "lfd" for μ).
+      lcfg: the learner config of the params to evaluate (head "policy" for μ).
       env_fn: builds one environment.
       seeds: the S run seeds (episode seeds and acting keys derive from them).
       act_fn: the pure acting function to jit (default `learner.make_act_seeds`); tests

@@ -76,7 +76,7 @@ class SelfTeachConfig:
 
 def student_config(lcfg: L.LearnerConfig) -> L.LearnerConfig:
     """The learner config under which μ's params {"encoder", "policy"} act (as lfd does)."""
-    return dataclasses.replace(lcfg, agent="lfd")
+    return dataclasses.replace(lcfg, head="policy")
 
 
 # --------------------------------------------------------------------------- labels

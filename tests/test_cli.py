@@ -159,7 +159,7 @@ def test_every_method_choice_reaches_the_learner_with_one_default():
     for cls in (Config, learner.LearnerConfig):  # inherited, never redefined
         assert not method & set(vars(cls).get("__annotations__", {})), cls
     l_fields = {f.name for f in dataclasses.fields(learner.LearnerConfig)}
-    backend = {"agent", "num_actions", "eps", "backend"}
+    backend = {"head", "num_actions", "eps", "backend"}
     assert l_fields - backend == set(LEARNER_FIELDS) == method | {"lr", "target_period"}
     over = dict(similarity="l2", subgoal="constant", tpg_return="task", tpg_baseline=True,
                 tpg_weight=0.25, huber_delta=None, hidden=32, key_dim=8, value_dim=4,

@@ -335,16 +335,20 @@ def test_every_arm_resolves_to_its_own_choices():
     assert cfgs["ours-no-guidance"].beta == 0.0 and cfgs["ours-frozen"].tpg_weight == 0.0
     assert cfgs["dqn-ln"].phi_norm == "layer" and cfgs["dqn"].phi_norm == "none"
     ln = cfgs["beyond-idm3-balanced-td-ln"]
-    assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm", "td", "layer")
-    assert ln.imitation_decay == 0 and cfgs["beyond-idm3-balanced-td-ln-decay"] == \
-        dataclasses.replace(ln, imitation_decay=1000, run_dir=cfgs[
-            "beyond-idm3-balanced-td-ln-decay"].run_dir)
+    assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm3-balanced-td-ln", "td",
+                                                           "layer")
+    # sgrl's method by name: the same config as the study's successor.
+    assert dataclasses.replace(cfgs["dqfd-idm"], agent=ln.agent, run_dir=ln.run_dir) == ln
+    decay = cfgs["beyond-idm3-balanced-td-ln-decay"]
+    assert ln.imitation_decay == 0 and decay == dataclasses.replace(
+        ln, imitation_decay=1000, agent=decay.agent, run_dir=decay.run_dir)
     full = cfgs["beyond-idm3-balanced-ln"]
     assert (full.imitation_scale, full.phi_norm, full.idm_frames) == ("fixed", "layer", 3)
     assert (cfgs["beyond-disc"].agent, cfgs["beyond-disc"].shaping) == ("beyond-disc", "disc")
     assert cfgs["beyond-disc"].phi_norm == "none" and cfgs["dqn"].shaping == "none"
-    assert cfgs["beyond-idm3-balanced-td-ln-disc"] == dataclasses.replace(
-        ln, shaping="disc", run_dir=cfgs["beyond-idm3-balanced-td-ln-disc"].run_dir)
+    disc = cfgs["beyond-idm3-balanced-td-ln-disc"]
+    assert disc == dataclasses.replace(ln, shaping="disc", agent=disc.agent,
+                                       run_dir=disc.run_dir)
     assert len({c.run_dir for c in cfgs.values()}) == len(study.ARMS)
     assert all(c.epochs == study.SCHEDULE["epochs"] and c.seeds == 1 for c in cfgs.values())
 
