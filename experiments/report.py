@@ -37,7 +37,7 @@ from sgrl.tasks import TASK_NAMES
 
 # The baselines first, then every agent of `sgrl.config.AGENT_TABLE` in its order.
 AGENT_ORDER = ("dqn", "lfd", *(a for a in AGENTS if a not in ("dqn", "lfd")))
-# DESIGN.md, "Paper Table 1 (game score, best model)".
+# docs/design.md, "Paper Table 1 (game score, best model)".
 PAPER_TABLE1 = {
     "dqn": dict(basic=82.5, corridor=2071, defend_center=11.82, health=1628,
                 predict_position=0.37),
@@ -228,7 +228,7 @@ def table1_markdown(t1: dict[str, Any]) -> str:
         "# Table 1: best-model score\n\n"
         f"Each seed's best checkpoint (by its per-epoch evaluation) played over "
         f"{t1['episodes']} test episodes at ε = {t1['epsilon']}; mean ± standard error over "
-        "seeds (n = seeds). Paper rows: DESIGN.md (the paper's Table 1).\n\n"
+        "seeds (n = seeds). Paper rows: docs/design.md (the paper's Table 1).\n\n"
         + markdown_table(["agent"] + tasks, rows)
         + "\n## Learning speed: mean evaluation return over training (area under the curve)\n\n"
         "The per-epoch evaluation return (metrics.jsonl `eval_return_mean`) averaged over "

@@ -1,6 +1,6 @@
 """Run configuration: one frozen dataclass, three presets, task defaults filled by `resolve`.
 
-Fields left `None` take the task's value from the paper's protocol (DESIGN.md,
+Fields left `None` take the task's value from the paper's protocol (docs/design.md,
 "Protocol"); `resolve` fills them so that `config.json` records every number a
 run used. Command-line overrides come from tyro (`python -m sgrl.train cpu --task
 corridor --seeds 5`); see `experiments/exp.py`.
@@ -37,7 +37,7 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
     "ours-no-guidance": ("ours", {"beta": 0.0}),
     "ours-half-data": ("ours", {"memory_keep": 0.5}),
     # Beyond the paper: the top-k over the expert frames' principal components
-    # (docs/method.md, "Method choices, and what the study found").
+    # (docs/method.md, "Method choices").
     "beyond-pixels": ("ours", {"similarity": "pixels"}),
     # ... and the guidance reward as a fixed shaping in those components, in the task
     # reward's units (the study's arm of the same name).
@@ -60,7 +60,7 @@ AGENT_TABLE: dict[str, tuple[str, dict[str, Any]]] = {
 AGENTS = tuple(AGENT_TABLE)
 PRESETS = ("paper", "cpu", "smoke")
 
-# The paper's per-task learning rates and the choices DESIGN.md fills in where it is silent.
+# The paper's per-task learning rates and the choices docs/design.md fills in where it is silent.
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "basic": dict(lr=1e-3, target_period=300, replay_capacity=10_000),
     "corridor": dict(lr=5e-4, target_period=1000, replay_capacity=30_000),

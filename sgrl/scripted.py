@@ -74,7 +74,7 @@ class _Expert:
 
 
 class BasicExpert(_Expert):
-    """Strafe to line up with the monster, then shoot (DESIGN anchor: 71–79).
+    """Strafe to line up with the monster, then shoot (docs/design.md's anchor: 71–79).
 
     The Cacodemon is ~62 units wide, so shooting within `tolerance` of its centre
     hits; strafing aims at where momentum will carry the player (`lead` steps).
@@ -96,7 +96,7 @@ class BasicExpert(_Expert):
 
 
 class DefendCenterExpert(_Expert):
-    """Turn to the nearest monster, shoot when in line (DESIGN anchor: 18.6).
+    """Turn to the nearest monster, shoot when in line (docs/design.md's anchor: 18.6).
 
     Ammunition is the limit (26 bullets), so it shoots only when the monster's
     half-width (`radius`) covers the line of sight, and waits `cooldown` steps
@@ -146,7 +146,7 @@ def scripted_expert(task: Task) -> Callable[[np.ndarray, Any], int]:
 
 
 class CorridorExpert(_Expert):
-    """Run to the vest, stopping to shoot the monsters ahead (DESIGN anchor: 2113).
+    """Run to the vest, stopping to shoot the monsters ahead (docs/design.md's anchor: 2113).
 
     The reward is progress along the corridor, with no cost for time, so killing
     the guards before walking past them trades nothing for fewer deaths.

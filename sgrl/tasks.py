@@ -4,7 +4,7 @@ Two profiles:
 
 - ``paper`` (default): the OpenAI Gym Doom (gym-doom, 2017) settings that the
   paper trained on, restored on top of ViZDoom 1.3's scenario files
-  (DESIGN.md, "Tasks (paper-era settings)").
+  (docs/design.md, "Tasks (paper-era settings)").
 - ``vizdoom``: exactly the values of ViZDoom 1.3.2's stock ``.cfg`` files
   (``tests/test_envs.py`` checks them against the files), for comparison with
   work that uses ViZDoom's own Gymnasium environments.
@@ -65,7 +65,7 @@ class Task:
 
 _ATTACK_TURN = ("ATTACK", "TURN_RIGHT", "TURN_LEFT")
 
-# gym-doom's settings (DESIGN.md). Button order follows gym-doom's action list,
+# gym-doom's settings (docs/design.md). Button order follows gym-doom's action list,
 # so that action indices mean what they meant in the paper.
 _PAPER = {
     "basic": Task(

@@ -242,7 +242,7 @@ def test_the_paper_rows_take_the_beta_whose_worse_task_is_better(tmp_path):
     assert table1[study_report.HALF_DATA[beta005]][study.TASKS[0]]["mean"] == 4.0
     text = study_report.markdown(report)
     assert f"over `{beta05}` (smaller t " in text and f": `{beta005}`." in text
-    # Until both can be judged, the rows are DESIGN.md's `ours` (β 0.5).
+    # Until both can be judged, the rows are docs/design.md's `ours` (β 0.5).
     for task in study.TASKS:  # it ran seeds 0 and 1
         shutil.rmtree(tmp_path / task / beta005 / "seed1")
     report = study_report.build(tmp_path)
