@@ -15,7 +15,7 @@ flax (``nn.max_pool``), XLA with sgrl's custom VJP (``pool_bias_relu``) and sgrl
 native kernels (``dnn_pool_bias_relu``: ``sgrl_pool_infer`` undifferentiated). The
 choices in ``sgrl.kernels.convs`` (s2d for XLA, plain for oneDNN, bf16 refresh products only
 past the first layer, the native pool where it is built) come from these tables
-(docs/method.md). Last, the first block (conv, bias, ReLU, pool) unfused and fused
+(docs/performance.md). Last, the first block (conv, bias, ReLU, pool) unfused and fused
 (``convs.dnn_conv1_pool``).
 
     python -m experiments.bench_layers

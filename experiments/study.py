@@ -232,7 +232,7 @@ def _check_final(arms) -> None:
     if FREEZE is None:
         raise ConfigError("the final stage (seeds 100–109) runs only after the method's "
                           "freeze: set experiments.study_grid.FREEZE in a commit of its own first "
-                          "(docs/method.md, \"The final test\")")
+                          "(docs/method.md, \"Development and the final test\")")
     allowed = ("dqn", FREEZE["method"], *FREEZE.get("secondary", ()))
     if extra := [a for a in arms if a not in allowed]:
         raise ConfigError(f"the final stage runs only the frozen arms ({', '.join(allowed)}); "

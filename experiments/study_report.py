@@ -108,7 +108,8 @@ HYPOTHESES = (
     ("B20 ... and faster than B11's successor without it", "beyond-idm3-balanced-td-ln-disc",
      "beyond-idm3-balanced-td-ln", +1),
     # Table 1's ablation rows, each against the paper's row they ablate (`ours-beta0.05`,
-    # the β that ``PAPER_CANDIDATES``' rule chose; docs/method.md, "Table 1's ablations").
+    # the β that ``PAPER_CANDIDATES``' rule chose; results/study_notes_paper.md, "Table 1's
+    # ablations").
     ("T1 the guidance reward makes the paper's method faster (β 0.05 against 0)",
      "ours-beta0.05", "ours-no-guidance", +1),
     ("T2 all of the expert's pairs make it faster than half of them", "ours-beta0.05",

@@ -75,7 +75,7 @@ class Method:
     """Beyond the paper (``PHI_NORMS``): "none" (the paper's φ = ReLU(dense)), or "layer",
     φ = ReLU(LayerNorm(dense)). Without it most of φ's ReLU units end up 0 on every state
     (``phi_dead_frac`` 0.7–0.9 in ``dqn`` too) and never receive a gradient again; with
-    it each state activates about half of them (docs/method.md)."""
+    it each state activates about half of them (results/study_notes_beyond.md)."""
     key_dim: int = 16
     """K, the dimension of keys k_i = W^k φ(ŝ_i)."""
     value_dim: int = 8
@@ -84,7 +84,7 @@ class Method:
     """Weight of the TPG loss (hparams["tpg_weight"]); it only reaches W^k, W^v anyway."""
     tpg_return: str = "nstep"
     """R_t of the TPG loss (``TPG_RETURNS``): "nstep", the n-step task return
-    bootstrapped from the target network (DESIGN.md's reading), or "task", the
+    bootstrapped from the target network (docs/design.md's reading), or "task", the
     window's discounted task rewards alone (no bootstrap from a Q that was trained
     on the guidance reward too)."""
     tpg_baseline: bool = False
@@ -104,7 +104,7 @@ class Method:
     at update u, so that TD alone has the last word, as Kickstarting (Schmitt et al.
     2018) anneals its teacher; 0 keeps λ constant (DQfD). The inverse model keeps
     training. Tried as the cure of defend_center's left-right jitter, it was not one
-    (docs/method.md, "What the decay arm showed")."""
+    (results/study_notes_challengers.md, "What the decay arm showed")."""
     margin: float = 0.8
     """The large-margin loss's margin ("idm"; DQfD's 0.8)."""
     imitation_scale: str = "fixed"
@@ -112,7 +112,8 @@ class Method:
     (DQfD), or "td", λ c · J(Q; c m) with c = mean |clip(δ, ±huber_delta)| over the batch
     (no gradient): the size of the TD loss's pull on Q per state, where J's pull is 1.
     On basic (TD errors of tens) c ≈ 1 and nothing changes; on defend_center (errors of
-    ~0.2) the margin loss no longer outweighs TD several times over (docs/method.md)."""
+    ~0.2) the margin loss no longer outweighs TD several times over
+    (results/study_notes_beyond.md)."""
     imitation_trust: str = "none"
     """How far the margin loss trusts the inverse model's labels ("idm";
     ``IMITATION_TRUSTS``): "none" (λ as it is), or "kappa", λ κ with κ the inverse model's
@@ -128,17 +129,19 @@ class Method:
     idm_frames: int = 2
     """How many consecutive frames the inverse model reads ("idm"): 2, (s_t, s_{t+1}); or
     3, (s_t, s_{t+1}, s_{t+2}), where an action shows one step late (defend_center's
-    pistol fires on the frame after the press: docs/method.md). With 3, transitions whose
-    episode ends at t+1 and expert pairs without a successor are left out."""
+    pistol fires on the frame after the press: results/study_notes_beyond.md). With 3,
+    transitions whose episode ends at t+1 and expert pairs without a successor are left
+    out."""
     margin_encoder: bool = True
     """The large-margin loss trains φ and the Q head ("idm"; DQfD); False: the Q head
     only, on φ held constant, so that imitation cannot reshape, or silence, the
-    representation that TD learns (docs/method.md: on defend_center it did)."""
+    representation that TD learns (results/study_notes_beyond.md: on defend_center it
+    did)."""
     idm_balance: bool = False
     """Train the inverse model on a class-balanced cross-entropy ("idm"): every action in
     the batch weighs the same, however often the agent took it. Otherwise the replay fills
     with the greedy action, which becomes the model's prior on the expert's ambiguous
-    pairs, which pull Q further toward it (docs/method.md)."""
+    pairs, which pull Q further toward it (results/study_notes_beyond.md)."""
     imitation_gate: float = 0.0
     """Beyond DQfD ("idm"): leave an expert state out of the margin loss where the
     agent's own view of it speaks for another action: a behaviour-cloning head μ on φ
@@ -150,7 +153,7 @@ class Method:
     basic's and defend_center's experts) keeps every state; μ starts uniform. The gate
     must exceed 1/A. On defend_center the expert turns towards a monster off the screen on
     40.5% of its turns (`python -m experiments.expert_view`): labels the frame cannot
-    predict (docs/method.md)."""
+    predict (results/study_notes_challengers.md)."""
     shaping: str = "none"
     """Beyond the paper (``SHAPINGS``), for the dqn learner only (agent ``beyond-disc``):
     "none", or "disc", potential-based shaping by a state discriminator. D(s), a network

@@ -61,10 +61,10 @@ sg = jax.lax.stop_gradient
 
 
 _COMPILER_OPTIONS = {
-    # Measured by `make bench` (docs/method.md): XLA's Eigen convolutions beat the
-    # default YNN kernels for the update (weight gradients) and, since the first layer
-    # runs on the space-to-depth grid (commit 1419e6b), for the large-batch refresh (3.84 s
-    # vs 6.21 s, measured at 041f1c5); YNN's are best for batch-1 acting.
+    # Measured by `make bench` (docs/performance.md): XLA's Eigen convolutions beat the
+    # default YNN kernels for the update (weight gradients) and, with the first layer
+    # on the space-to-depth grid, for the large-batch refresh (3.84 s vs 6.21 s); YNN's
+    # are best for batch-1 acting.
     # 512-bit vectors help the update's fused elementwise loops (pools, ReLU masks).
     # No fast-math: masked pairs are −inf.
     "update": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",

@@ -37,7 +37,7 @@ _PRESETS = {
     # The act encoder is XLA's at batch 1 everywhere: its default YNN convolutions beat
     # oneDNN's there (`make bench ARGS=learner`, docs/performance.md). The refresh runs
     # bf16 products on oneDNN: the cache is a snapshot already stale between refreshes,
-    # and bf16 makes the refresh fit its budget (docs/method.md). "map" runs the update
+    # and bf16 makes the refresh fit its budget (docs/performance.md). "map" runs the update
     # once per seed as one loop body, ~50x slower on XLA's convolutions, which lose
     # their fast path inside a loop body: "seed" unrolls the seeds instead.
     "native": ("onednn", "seed", "bf16", "map", "native"),

@@ -102,7 +102,7 @@ def per_seed(f, fold: bool = False, sequential: bool = False):
     A vmap over per-seed weights would otherwise turn a convolution into a
     grouped convolution, which XLA's CPU backend runs several times slower than
     the same convolutions one after another; ``sgrl.learner.make_update`` uses
-    the same rule for the whole update (docs/method.md has the measurements).
+    the same rule for the whole update (docs/performance.md has the measurements).
     With ``fold``, a vmap that batches only the first argument folds the vmapped
     axis into that argument's leading axis instead (one big call, not a loop).
 
@@ -110,7 +110,7 @@ def per_seed(f, fold: bool = False, sequential: bool = False):
     run as one ``lax.map`` body instead: the program holds one copy of ``f``, so
     its buffers are reused from one index to the next. That is the faster form for
     the whole update on the native kernels, and ~50× slower on XLA's own
-    convolutions, which lose their fast path inside a loop body (docs/method.md).
+    convolutions, which lose their fast path inside a loop body (docs/performance.md).
     """
 
     @functools.wraps(f)

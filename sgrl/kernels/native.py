@@ -4,12 +4,11 @@ and the extractor's top-k.
 XLA's CPU convolutions (Eigen) need the weight gradient's operands transposed
 ([C, H, W, B] and [H, W, B, F]). Per layer and pass on this machine they take from
 about oneDNN's time (the second layer's input gradient) to 3.8 × it (the weight
-gradients), transposes included (``python -m experiments.bench_layers``; the range
-quoted in commit ``68d8439``).
+gradients), transposes included (``python -m experiments.bench_layers``).
 ``sgrl/kernels/_native/onednn_conv.cc`` wraps oneDNN's forward, backward-data and
 backward-weights convolutions (NHWC activations, HWIO kernels: no transposes)
 as three FFI handlers, and ``sgrl/kernels/_native/pool.cc`` the 3×3/2 max-pool with its bias
-and ReLU (forward with an int8 residual, forward without, backward; docs/method.md,
+and ReLU (forward with an int8 residual, forward without, backward; docs/performance.md,
 "Native pool") and the encoder's one-channel first block, convolution and pool fused
 (the same three passes, kernel and bias gradients; "Fused first block"), and
 ``sgrl/kernels/_native/topk.cc`` the extractor's scores with their exact top-k in one pass
@@ -86,10 +85,10 @@ def available() -> bool:
     # OpenMP's wait policy is left at libgomp's default: a thread spins a bounded while
     # (300,000 iterations) after a parallel region, then sleeps. The refresh, hundreds
     # of short kernels in a row, ran 1.36–1.38 s against 1.66–1.82 s with
-    # OMP_WAIT_POLICY=passive (set from f594134 until 195552c), the dqn update 64–66 vs
+    # OMP_WAIT_POLICY=passive, the dqn update 64–66 vs
     # 68–77 ms (alternating fresh processes). OMP_WAIT_POLICY=active (endless
     # spinning) slowed even an XLA-only update in the same process 1.6–2 ×
-    # (docs/method.md). A user's setting is never touched.
+    # (docs/performance.md). A user's setting is never touched.
     try:
         _load_onednn()
         lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
