@@ -216,8 +216,7 @@ def bench_defaults(rng, memory, peak):
     dqn, ours = lcfg("dqn"), lcfg("ours")
     # Two groups, each interleaved: a training process runs one formulation, and timed
     # in the same rounds as XLA's (Eigen) programs the oneDNN ones ran up to 25% slower
-    # (before commit da49324: the dqn update at 13.1 updates/s there, 16.1–17.1 in the
-    # seed rows).
+    # (the dqn update at 13.1 updates/s there, 16.1–17.1 in the seed rows).
     times = interleaved({"dqn": update_step(dqn, opts, rng, memory),
                          "ours": update_step(ours, opts, rng, memory)})
     times |= interleaved({"dqn xla": update_step(lcfg("dqn", "seed"), opts, rng, memory),

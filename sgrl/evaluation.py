@@ -219,8 +219,8 @@ def write_json(path: str | os.PathLike, obj: dict[str, Any]) -> None:
 
 
 # How a model's memory cache is made for evaluation; part of every cached result, so
-# that results made otherwise are recomputed. (Before commit 1a71c36 the best models were
-# evaluated with the latest parameters' cache: another encoder's keys.)
+# that results made otherwise are recomputed (results made with the latest parameters'
+# cache, another encoder's keys, are not reused).
 MEMORY_CACHE = "encoded by the evaluated parameters"
 
 

@@ -176,7 +176,7 @@ def test_seed_vmap_moves_no_more_bytes_per_seed_than_one_seed(memory):
 
     On XLA's convolutions and pools: the cost analysis cannot see into FFI calls, so
     with the native kernels it would count little but the per-seed slices (1.34×
-    measured at commit b5b7d52, of a much smaller total). The seed loop is the same for every
+    measured, of a much smaller total). The seed loop is the same for every
     encoder."""
     cfg = dataclasses.replace(CFG, backend=kernels.backend("seed"))
     update, batch = learner.make_update(cfg), make_batch(np.random.default_rng(7))

@@ -30,7 +30,7 @@ FOUR_DEVICES = {"XLA_FLAGS": " ".join([os.environ.get("XLA_FLAGS", ""),
 # nearly equal frames it amplifies rounding, so its epoch mean (and the TPG loss that
 # uses it) agrees to a few percent, the rest to 1e-3. The total loss is td + tpg, so it
 # carries the TPG loss's deviation (1.2e-3 measured once the first layer ran on the
-# space-to-depth grid, commit 1419e6b).
+# space-to-depth grid).
 LOOSE = {"guidance_mean": 5e-2, "tpg_loss": 5e-2, "loss": 5e-3}
 
 # Trains in this process and prints, as JSON, how the returned parameters are sharded.

@@ -88,10 +88,10 @@ def test_sigkill_at_random_moments_then_resume_gives_identical_metrics(reference
     checkpoint, the second after epoch 1's), then a resume.
 
     The kills are placed after a checkpoint, not at a random time since the start: a
-    faster update let the whole run finish inside a 0.5–6 s window (fixed in 46d4176).
+    faster update let the whole run finish inside a 0.5–6 s window.
     Each kill waits a random fraction (up to half) of the reference run's epoch time,
     measured on this machine, not a fixed second: a faster update let epoch 2 finish
-    inside a 1 s window on CI (fixed in 6515fc3). A run that finished anyway (a stalled
+    inside a 1 s window on CI. A run that finished anyway (a stalled
     host) is tried again in a fresh directory, at most three times.
     """
     epoch_s = min(m["epoch_time"] for m in read_metrics(reference / "metrics.jsonl")
@@ -254,7 +254,7 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
 
 def test_a_checkpoint_from_before_envs_per_seed_resumes_exactly(reference, tmp_path,
                                                                  expert_file):
-    """A run written by sgrl before commit 73a9877 (no `envs_per_seed` in config.json, the
+    """A run written by an older sgrl (no `envs_per_seed` in config.json, the
     pending guidance state as [S, H]) is resumed, here extended by an epoch, exactly."""
     run = tmp_path / "old"
     run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "2"))
