@@ -1,6 +1,6 @@
 """Run configuration: one frozen dataclass, three presets, task defaults filled by `resolve`.
 
-Fields left `None` take the task's value from the paper's protocol (DESIGN.md,
+Fields left `None` take the task's value from the paper's protocol (docs/design.md,
 "Protocol"); `resolve` fills them so that `config.json` records every number a
 run used. Command-line overrides come from tyro (`python -m sgrl.train cpu --task
 corridor --seeds 5`); see `experiments/exp.py`.
@@ -34,7 +34,7 @@ AGENTS = agents.AGENTS
 """Every `--agent` name (the registry, `sgrl.agents.REGISTRY`)."""
 PRESETS = ("paper", "cpu", "smoke")
 
-# The paper's per-task learning rates and the choices DESIGN.md fills in where it is silent.
+# The paper's per-task learning rates and the choices docs/design.md fills in where it is silent.
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "basic": dict(lr=1e-3, target_period=300, replay_capacity=10_000),
     "corridor": dict(lr=5e-4, target_period=1000, replay_capacity=30_000),
