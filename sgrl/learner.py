@@ -28,7 +28,7 @@ Gradient routing (the method, not an optimization):
 
 import dataclasses
 from functools import partial
-from typing import Any, NamedTuple
+from typing import Any
 
 import flax.struct
 import jax
@@ -37,6 +37,7 @@ import optax
 
 from sgrl import agents, losses, networks, subgoals
 from sgrl.agents import HEADS
+from sgrl.batch import Batch
 from sgrl.choices import (
     GUIDANCE_SCALES,
     GUIDANCE_SPACES,
@@ -150,24 +151,6 @@ class LearnerConfig(Method):
     backend: Backend = Backend()
     """How the functions are computed, not what they compute (``Backend``; default
     XLA's reference formulations). ``sgrl.kernels.backend`` builds the fast ones."""
-
-
-class Batch(NamedTuple):
-    """A replay batch; every field has a leading [B] ([S, B] under the seed vmap).
-
-    For ``lfd`` only ``obs`` and ``action`` are read (expert (s, a) pairs).
-    """
-
-    obs: jax.Array  # u8[B, h, w, 1]  s_t
-    action: jax.Array  # i32[B]  a_t
-    obs_tp1: jax.Array  # u8[B, h, w, 1]  s_{t+1}, for the TPG direction
-    rewards: jax.Array  # f32[B, n]  task rewards r_{t+1..t+n}
-    guidance: jax.Array  # f32[B, n]  guidance rewards stored at collection
-    terminated: jax.Array  # f32[B, n]
-    truncated: jax.Array  # f32[B, n]
-    obs_tpn: jax.Array  # u8[B, h, w, 1]  s_{t+m}, m = n or the first end
-    obs_tp2: jax.Array | None = None  # u8[B, h, w, 1]  s_{t+2}, valid where step t+1 is
-    # in the window (terminated[:, 0] = truncated[:, 0] = 0); read by idm_frames = 3 only
 
 
 @flax.struct.dataclass

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from sgrl import seeding
-from sgrl.learner import Batch
+from sgrl.batch import Batch
 
 _TRANSITION_FIELDS = ("action", "reward", "guidance", "terminated", "truncated")
 

@@ -10,8 +10,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # docs/interfaces.md's layers as one order: a module imports only modules before it.
 # A package's __init__ is its own name ("kernels"), its modules are "kernels.native" etc.
-ORDER = ("tasks", "choices", "agents", "seeding", "allocator", "reaper", "checkpoint", "logs",
-         "networks", "subgoals", "losses", "learner",
+ORDER = ("tasks", "choices", "agents", "batch", "seeding", "allocator", "reaper",
+         "checkpoint", "logs", "networks", "subgoals", "losses", "learner",
          "kernels.native", "kernels.convs", "kernels", "kernels.__main__", "config",
          "datasets", "envs", "scripted", "actors", "replay", "parallel",
          "runs", "evaluation", "selfteach", "experts", "train")
@@ -110,3 +110,14 @@ def test_experiments_import_each_other_without_cycles():
 
     for m in sorted(edges):
         visit(m)
+
+
+def test_the_replay_imports_no_jax():
+    """The NumPy replay and the types it shares with the learner load without JAX."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import sgrl.replay, sgrl.batch; "
+            "bad = [m for m in ('jax', 'flax', 'optax', 'chex') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

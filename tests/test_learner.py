@@ -584,11 +584,32 @@ def test_expert_pairs_are_drawn_from_the_allowed_pairs_by_key(memory):
     assert not np.array_equal(pairs, draw(jax.random.fold_in(jax.random.key(5), 1), mem, 200))
 
 
-def test_imitation_must_be_known_and_needs_the_dqn_learner():
+def test_imitation_must_be_known_and_needs_the_q_head():
     with pytest.raises(ValueError, match="imitation"):
         learner.make_loss(dataclasses.replace(IDM, imitation="bc"))
-    with pytest.raises(ValueError, match="dqn"):
+    with pytest.raises(ValueError, match="needs the head 'q'"):
         learner.make_loss(dataclasses.replace(CFG, imitation="idm"))
+    with pytest.raises(ValueError, match="head must be one of"):
+        learner.make_loss(dataclasses.replace(CFG, head="ours"))
+
+
+def test_the_loss_is_the_sum_of_the_agents_terms_in_order(memory):
+    """make_loss sums exactly ``agents.loss_terms``' terms: each term's part, added in
+    order, is the loss."""
+    from sgrl import agents
+
+    cfg = dataclasses.replace(IDM, imitation_weight=0.7)
+    state = init(jax.random.key(27), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(27))
+    assert agents.loss_terms(cfg.head, cfg) == ("td", "idm", "margin")
+    f = learner._q_forward(state.params, state, batch, memory, cfg)
+    parts = [learner.TERMS[t](state.params, state, batch, memory, cfg, f)[0]
+             for t in agents.loss_terms(cfg.head, cfg)]
+    loss, m = learner.make_loss(cfg)(state.params, state, batch, memory)
+    assert float(loss) == pytest.approx(float(parts[0] + parts[1] + parts[2]), rel=1e-6)
+    assert float(m["td_loss"]) == pytest.approx(float(parts[0]), rel=1e-6)
+    assert agents.loss_terms("factorized", CFG) == ("td", "tpg")
+    assert agents.loss_terms("policy", CFG) == ("bc",)
 
 
 def _shift_problem(rng, n, actions=None):
