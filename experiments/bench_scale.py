@@ -3,7 +3,7 @@
     python -m experiments.bench scale              # all three
     python -m experiments.bench_scale overhead     # one of them: overhead, devices, envs
 
-Overhead: the trainer's update (`sgrl.train.Learner`, `jit(shard_map(vmap(update)))`
+Overhead: the trainer's update (`sgrl.compiled.Learner`, `jit(shard_map(vmap(update)))`
 on a 1-device mesh) against a plain `jit(vmap(update))`, 2 seeds of `ours`, batch 64,
 a 10,000-pair memory, timed alternately (`bench_learner.interleaved`, medians of 6).
 
@@ -66,7 +66,7 @@ def overhead(S: int = 2) -> None:
     from experiments.bench_learner import interleaved, make_batch, make_memory
     from sgrl import kernels, parallel, subgoals
     from sgrl import learner as L
-    from sgrl.train import Learner, _finite_or_unchanged
+    from sgrl.compiled import Learner, finite_or_unchanged
 
     cfg = L.LearnerConfig(head="factorized", num_actions=4, backend=kernels.backend())
     rng = np.random.default_rng(0)
@@ -75,7 +75,7 @@ def overhead(S: int = 2) -> None:
     mesh = parallel.SeedMesh(S, 1)
     memories = {"mesh": mesh.put(memory, axes), "plain": memory}
     fns = {"mesh": Learner(cfg, memories["mesh"], mesh).update,
-           "plain": jax.jit(jax.vmap(_finite_or_unchanged(L.make_update(cfg)),
+           "plain": jax.jit(jax.vmap(finite_or_unchanged(L.make_update(cfg)),
                                      in_axes=(0, 0, axes)),
                             donate_argnums=0, compiler_options=L.compiler_options("update"))}
     init = jax.vmap(lambda k: L.init(k, cfg))(jax.vmap(jax.random.key)(jnp.arange(S)))

@@ -282,7 +282,7 @@ class Actor:
     Args:
       envs: the training environments (`EnvGroup`, k = `envs.streams` per seed).
       replay: this process's `sgrl.replay.Replay`.
-      learner: the run's jitted functions (`sgrl.train.Learner`: `act`, `guidance`,
+      learner: the run's jitted functions (`sgrl.compiled.Learner`: `act`, `guidance`,
         `guide_state`, `uses_memory`).
       mesh: the run's `sgrl.parallel.SeedMesh`.
       timed: `timed(name)`, a context manager that adds a block's wall time to the

@@ -20,6 +20,7 @@ from sgrl import agents, datasets, kernels, seeding, subgoals
 from sgrl import learner as L
 from sgrl.checkpoint import Checkpointer
 from sgrl.choices import Method
+from sgrl.compiled import make_refresh_seeds
 from sgrl.config import Config, ConfigError, head
 from sgrl.replay import Replay
 from sgrl.tasks import get_task
@@ -118,22 +119,6 @@ def load_memory(cfg: Config, seeds: list[int]) -> tuple[subgoals.Memory, np.ndar
         memory = memory.replace(mask=memory.mask & keep)
     actions = datasets.load_actions(cfg.expert) if "expert_actions" in need else None
     return memory, actions
-
-
-def make_refresh_seeds(lcfg: L.LearnerConfig):
-    """`refresh(params [S], memory [S]) -> memory`: each seed's cache re-encoded by its φ."""
-    refresh = L.make_refresh(lcfg)
-
-    def refresh_seeds(params, memory):
-        # Seeds in turn inside one program: a vmapped refresh (batched per-seed
-        # convolutions over F frames) took 1.27 x the seeds' refreshes in turn here.
-        def one(p_and_mask):
-            p, mask = p_and_mask
-            return refresh(p, memory.replace(mask=mask, cache=memory.cache[0])).cache
-
-        return memory.replace(cache=jax.lax.map(one, (params, memory.mask)))
-
-    return refresh_seeds
 
 
 @dataclasses.dataclass(frozen=True)

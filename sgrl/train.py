@@ -20,7 +20,6 @@ import os
 import signal
 import sys
 import time
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from sgrl import allocator, envs, parallel, seeding, subgoals
 from sgrl import learner as L
 from sgrl.actors import Actor, EnvGroup
 from sgrl.checkpoint import Checkpointer
+from sgrl.compiled import Learner, select_seeds
 from sgrl.config import Config, resolve
 from sgrl.evaluation import play_episodes
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
@@ -40,7 +40,6 @@ from sgrl.runs import (
     kernels_backend,
     learner_config,
     load_memory,
-    make_refresh_seeds,
     make_replay,
 )
 
@@ -123,71 +122,6 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-class Learner:
-    """The jitted, seed-vmapped learner functions of one run, shard-parallel over `mesh`.
-
-    Each is `jit(shard_map(vmap(f)))`: every device runs the vmap over its own block of
-    seeds; the pure functions of `sgrl.learner` are used unchanged. `act`, `encode` and
-    `guidance` take a second axis, the k environments of each seed: `[S, k, ...]`.
-    """
-
-    def __init__(self, lcfg: L.LearnerConfig, memory: subgoals.Memory,
-                 mesh: parallel.SeedMesh):
-        axes = subgoals.seed_axes(memory)
-        self.uses_memory = "memory" in L.needs(lcfg)
-        update = jax.vmap(_finite_or_unchanged(L.make_update(lcfg)), in_axes=(0, 0, axes))
-        self.update = jax.jit(mesh.shard_map(update, (0, 0, axes), 0), donate_argnums=0,
-                              compiler_options=L.compiler_options("update"))
-        # obs [S, k, ...]: k environments per seed; stream j acts with the key of
-        # environment step `counter + j`.
-        self.act = jax.jit(mesh.shard_map(L.make_act_seeds(lcfg), (0, axes, 0, 0, None, None),
-                                          0),
-                           compiler_options=L.compiler_options("act"))
-        # A final state in the guidance reward's space (it is never acted on).
-        guide_state = jax.vmap(jax.vmap(L.make_guide_state(lcfg), in_axes=(None, None, 0)),
-                               in_axes=(0, axes, 0))  # obs: [S, k, ...]
-        self.guide_state = jax.jit(mesh.shard_map(guide_state, (0, axes, 0), 0))
-        reward = partial(L.guidance_reward, eps=lcfg.eps, space=lcfg.guidance_space)
-        guidance = jax.vmap(jax.vmap(reward, in_axes=(None, 0, 0, 0)))  # [S, k]
-        self.guidance = jax.jit(mesh.shard_map(guidance, 0, 0))
-        self.refresh = jax.jit(mesh.shard_map(make_refresh_seeds(lcfg), (0, axes), axes),
-                               compiler_options=L.compiler_options("refresh"))
-        # Read at log time only (the study's diagnostics; sgrl.learner.make_diagnostics).
-        diagnose = jax.vmap(L.make_diagnostics(lcfg), in_axes=(0, 0, axes))
-        self.diagnose = jax.jit(mesh.shard_map(diagnose, (0, 0, axes), 0))
-        if self.uses_memory:
-            chosen = jax.vmap(L.make_chosen(lcfg), in_axes=(0, 0, axes))
-            self.chosen = jax.jit(mesh.shard_map(chosen, (0, 0, axes), 0))
-
-
-def _finite_or_unchanged(update):
-    """Wraps `update` so that a non-finite loss or parameter leaves the state as it was.
-
-    Returns `update'(state, batch, memory) -> (state, metrics, finite bool[])`; the host
-    reads `finite` and stops or skips (`Config.nan_policy`) — training never continues
-    from garbage.
-    """
-    def guarded(state, batch, memory):
-        new, metrics = update(state, batch, memory)
-        finite = jnp.isfinite(metrics["loss"]) & jnp.all(jnp.stack(
-            [jnp.isfinite(x).all() for x in jax.tree.leaves(new.params)]))
-        keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(finite, x, y), a, b)  # noqa: E731
-        new = new.replace(params=keep(new.params, state.params),
-                          target_params=keep(new.target_params, state.target_params),
-                          opt_state=keep(new.opt_state, state.opt_state),
-                          step=jnp.where(finite, new.step, state.step))
-        return new, metrics, finite
-
-    return guarded
-
-
-@jax.jit
-def _select_seeds(which, new, old):
-    """Per seed, `new` where `which` bool[S] else `old` (trees with a leading [S])."""
-    return jax.tree.map(
-        lambda a, b: jnp.where(which.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
-
-
 def epsilon(cfg: Config, epoch: int) -> float:
     """ε of an epoch: eps_start × eps_decay^epoch, floored at eps_min."""
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay**epoch)
@@ -262,7 +196,7 @@ class BestModels:
         means = np.array([np.mean(r) for r in eval_returns])
         better = means > self.returns
         if mesh.any(better.any()):
-            self.params = _select_seeds(mesh.shard(better), params, self.params)
+            self.params = select_seeds(mesh.shard(better), params, self.params)
             self.returns = np.where(better, means, self.returns)
             self.epochs = np.where(better, epoch, self.epochs)
 

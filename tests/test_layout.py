@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ORDER = ("tasks", "choices", "agents", "batch", "seeding", "allocator", "reaper",
          "checkpoint", "logs", "networks", "subgoals", "losses", "learner",
          "kernels.native", "kernels.convs", "kernels", "kernels.__main__", "config",
-         "datasets", "envs", "scripted", "actors", "replay", "parallel",
+         "parallel", "compiled", "datasets", "envs", "scripted", "actors", "replay",
          "runs", "evaluation", "selfteach", "experts", "train")
 METHOD = ("networks", "subgoals", "losses", "learner")
 METHOD_THIRD_PARTY = {"jax", "flax", "optax", "chex", "numpy"}
