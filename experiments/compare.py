@@ -44,7 +44,7 @@ class Args:
     task: str = "basic"
     a: str = "ours"
     b: str = "dqn"
-    out: str = "results"
+    out: str = "runs/report"
     """Where compare_<task>.md/.json go."""
     threshold: float | None = None
     """Return that counts as learned (None: halfway from random to the scripted expert)."""

@@ -67,7 +67,7 @@ class Args:
 
     runs: str = "runs/paper/cpu"
     """Directory of <task>/<agent>/ run directories (make paper's <root>/<preset>)."""
-    out: str = "results"
+    out: str = "runs/report"
     """Where the tables and plots go."""
     episodes: int = 100
     """Test episodes per seed of the best-model evaluation (Table 1, Table 2)."""

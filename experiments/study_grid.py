@@ -10,7 +10,7 @@ on the same code, seeds and expert data.
 ε × 0.9 per epoch, 5 evaluation episodes) for 30 epochs, 3,000 updates. On this
 2-core machine, with the cores shared with test runs, basic's first units took 304 s
 (`dqn`) and 527 s (`ours`), the sum of their `epoch_time`s; in the `cpu` preset's
-3-seed runs (`results/cpu_3seeds_runs`) `dqn` first scored above 0 on basic at epochs
+3-seed runs `dqn` first scored above 0 on basic at epochs
 17, 23 and 24, so 30 epochs cover the part of the curve where "faster" is decided.
 
 **Two units side by side, one core each.** Two units whose thread pools share both
