@@ -1,80 +1,24 @@
 r"""The study's grid: its arms, stages, tasks and schedule (`make study` runs it,
-`experiments.study_report` reads it).
+`experiments.study_report` reads it, `experiments.final` takes its frozen final test).
 
-**Stages.** Screening trains every arm on seeds 0–2; confirmation trains the arms that
-matter on seeds 10–19, which screening never used, so that no verdict is chosen and
-tested on the same data. `dqn` and `ours` are part of every stage: every comparison is
-on the same code, seeds and expert data.
+**Stages** (``STAGES``). `screen` (seeds 0–2) and `dev` (3–9) are the development seeds,
+free to explore; `confirm` (10–19) tested the study's pre-registered hypotheses on seeds
+screening never used; `final` (100–109) is the method's pre-registered test, which runs
+only after ``FREEZE`` is set. `dqn` is part of every stage: every comparison is on the
+same code, seeds and expert data.
 
 **Schedule** (``SCHEDULE``): the `cpu` preset (one update per 2 environment steps,
-ε × 0.9 per epoch, 5 evaluation episodes) for 30 epochs, 3,000 updates. On this
-2-core machine, with the cores shared with test runs, basic's first units took 304 s
-(`dqn`) and 527 s (`ours`), the sum of their `epoch_time`s; in the `cpu` preset's
-3-seed runs `dqn` first scored above 0 on basic at epochs
-17, 23 and 24, so 30 epochs cover the part of the curve where "faster" is decided.
+ε × 0.9 per epoch, 5 evaluation episodes) for 30 epochs, 3,000 updates: the part of the
+curve where "faster" is decided on basic (docs/design.md, "Protocol").
 
-**Two units side by side, one core each.** Two units whose thread pools share both
-cores ran 4–5 × slower each than alone (an `ours` epoch of basic: 12 s alone, 45–60 s
-beside another unit). Pinned to a core each with one thread, they do not fight: in a
-3-epoch `dqn` run of basic (`python -m experiments.exp cpu --task basic --agent dqn
---seeds 1 --epochs 3 --run-dir DIR`, the `update_time` of its last two epochs), 100
-updates took 18.4 s alone on 2 threads and 31 s each for two runs side by side on a core
-each, 1.19 × the throughput, with `metrics.jsonl` bitwise the same as the 2-thread run's
-(every key but times and rates). So a grid can run as two
-`make study` processes over disjoint units, each under
-`taskset -c K env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`.
-A test run beside a unit still slows it 2–3 ×.
-
-**The confirmation stage** trains `dqn` and the successor the screening chose
-(``SUCCESSOR_CANDIDATES``; `results/study.md`, "The successor") on seeds 10–19 of both
-tasks, one task per core:
+**Running units.** A unit is one (task, arm, seed). Two units side by side run best
+pinned to a core each with one thread, each as its own `make study` over disjoint units
+(docs/performance.md, "Study units", says why and what they cost):
 
     taskset -c 0 env OMP_NUM_THREADS=1 XLA_FLAGS=--xla_cpu_multi_thread_eigen=false \
-      make study STAGE=confirm ARGS="--tasks basic --arms dqn,beyond-idm3-balanced-td-ln"
-    taskset -c 1 env ... ARGS="--tasks defend_center --arms dqn,beyond-idm3-balanced-td-ln"
+      make study STAGE=dev ARGS="--tasks corridor --arms dqn,dqfd-idm --seeds 3,4"
 
-**The five-task table** (``TABLE_ARMS``; the report's "The paper's tables") takes the
-confirmation stage's units, seeds 10–14 of every task (10–19 of basic and defend_center
-for `dqn` and the successor): `dqn`, the successor and the paper's agent on all five,
-`lfd`, `ours-no-guidance` and the half-data arm on basic and defend_center. The paper's
-agent is the ``PAPER_CANDIDATES`` arm the rule chose (`ours-beta0.05`, with
-`ours-beta0.05-half-data`), e.g.
-
-    taskset -c 0 env ... make study STAGE=confirm \
-      ARGS="--tasks all --arms ours-beta0.05 --seeds 10,11,12,13,14"
-    taskset -c 1 env ... make study STAGE=confirm ARGS="--tasks basic,defend_center \
-      --arms ours-no-guidance,ours-beta0.05-half-data --seeds 10,11,12,13,14"
-
-``SINGLE_TASK_TESTS`` adds `ours-beta0.05`'s defend_center seeds 15–19
-(`--tasks defend_center --arms ours-beta0.05 --seeds 15,16,17,18,19`) and seeds 10–19
-of `ours`, `ours-frozen`, `ours-baseline` and `ours-const-g` there, run seed by seed
-across the four arms (`--tasks defend_center --arms ours --seeds 10`, then the next arm).
-
-Pinned, two side by side, a unit's training took (`wall_s_this_call` in its `unit.json`)
-8.7–9.7 min for `dqn-ln` on defend_center, 16.8–19.0 min for the successor on basic and
-15.7–17.3 min for `ours` on basic; `beyond-disc` took 29–32 min on defend_center and on
-basic beside another `beyond-disc` unit, and `beyond-idm3-balanced-td-ln-disc` 42–43 min
-beside another of its own and 31 min beside `ours-beta0.05` on basic, which took 16 min
-there (29.5–43.5 min on defend_center, 16.8–19.7 min on health). The same arm's update
-time varies up to 2 × from unit to unit, which plans should allow for: in updates (the
-sum of `update_time` in `metrics.jsonl`) `ours`' defend_center units spent 530 and 546 s
-for seeds 0 and 2 and 1,087 s for seed 1; `ours-beta0.05`'s, each beside another of its
-own, 953–986 s for seeds 0–2 and 1,283–1,500 s for seeds 10–13. Each `unit.json`
-records what the machine gave the unit (`experiments.study._host_times`): its process's
-CPU seconds per wall second and the hypervisor's steal share while it ran, so that a slow
-unit can be told from a busy host, and its allocator. `ours-beta0.05`'s defend_center
-seeds 18 and 19 took 2,508 and 2,460 s with 0.96 CPU seconds per wall second and 0.14%
-steal, and its health seeds 12 and 13 2,526 and 2,392 s (0.93–0.94, 0.2% steal), 2.2 ×
-seeds 10–11's 1,008–1,182 s on another machine. Those four had their core, but they were
-started by hand without the Makefile's preload, under glibc's malloc: health seed 14's
-epochs took 51.8–58.8 s so, and 36.2–40.3 s once resumed under mimalloc on the same
-machine (docs/performance.md, "mimalloc"). Run units through `make study` (or with
-`env $(python -m sgrl.allocator)`), and time a unit on the machine it runs on (its
-first epochs' `epoch_time`). On an AMD EPYC family 26 (`cpu` in `unit.json`), two
-pinned side by side with a test run beside them most of the time, the units of
-`ours-l2`, `-baseline`, `-const-g` and `-frozen` took 14.1–24.9 min each, and their
-defend_center confirmation units, two side by side with little else running, 9.8–13.9
-min each, test-time evaluations included.
+`results/study.md` ("Unit wall times") gives every arm's measured unit time.
 """
 
 from __future__ import annotations

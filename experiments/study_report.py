@@ -231,6 +231,7 @@ def load_units(results: Path) -> list[dict[str, Any]]:
                           actions=lines[-1].get("train_action_frac"),
                           actions_late=_late_actions(late),
                           epoch_time=float(np.sum([m["epoch_time"] for m in lines])),
+                          wall_s=info.get("wall_s_this_call"),
                           **_evaluations(info_path.parent)))
     return units
 
@@ -376,6 +377,27 @@ def coverage(by: dict[tuple[str, str, str], list[dict]]) -> dict[str, Any]:
                                   for arm in arms}}
 
 
+def wall_times_markdown(units: list[dict]) -> list[str]:
+    """Each (task, arm)'s unit wall time (`wall_s_this_call`: training and the test-time
+    evaluations, as the unit ran; units ran pinned to a core, two side by side), in
+    minutes: median and range over its units, with n."""
+    cells: dict[tuple[str, str], list[float]] = {}
+    for u in units:
+        if u.get("wall_s"):
+            cells.setdefault((u["task"], u["arm"]), []).append(u["wall_s"] / 60)
+    out = ["## Unit wall times", "",
+           "Minutes per unit (`wall_s_this_call` in `unit.json`: training and the test-time "
+           "evaluations; pinned to one core, two units side by side, other work beside them "
+           "at times): median [range], n.", "",
+           "| task | arm | median | range | n |", "|---|---|---:|---|---:|"]
+    order = {a: i for i, a in enumerate(ARMS)}
+    for (task, arm), v in sorted(cells.items(), key=lambda kv: (
+            TASK_NAMES.index(kv[0][0]), order.get(kv[0][1], len(order)), kv[0][1])):
+        out.append(f"| {task} | `{arm}` | {np.median(v):.1f} | {min(v):.1f}–{max(v):.1f} | "
+                   f"{len(v)} |")
+    return out + [""]
+
+
 def coverage_markdown(c: dict[str, Any]) -> list[str]:
     used = [s for s in STAGES if any(per[t][s] for per in c["n"].values() for t in c["tasks"])]
     cols = [(t, s) for t in c["tasks"] for s in used]  # (stages no unit has yet left out)
@@ -434,7 +456,7 @@ def markdown(report: dict[str, Any]) -> str:
            "and the 95% percentile bootstrap (seeds resampled), which alone decides "
            "nothing. n is the number of seeds in each cell.", "",
            "Rebuilt from the committed files by `make study-report`.", "",
-           *coverage_markdown(report["coverage"])]
+           *coverage_markdown(report["coverage"]), *wall_times_markdown(units)]
     for stage in STAGES:
         rows = [r for r in table if r["stage"] == stage]
         if not rows:
