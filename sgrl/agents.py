@@ -86,6 +86,8 @@ REGISTRY: dict[str, Agent] = _entries(
          **_IDM3),
     _row("dqfd-idm-kappa", "dqfd-idm, λ weighed by the inverse model's chance-corrected "
          "balanced accuracy on the agent's batch", base="dqfd-idm", imitation_trust="kappa"),
+    _row("dqfd-idm-kappa-noln", "dqfd-idm-kappa without the LayerNorm on φ",
+         base="dqfd-idm-kappa", phi_norm="none"),
     _row("dqfd-idm-conf50", "dqfd-idm, an expert state imitated only where the inverse "
          "model gives its label probability ≥ ½", base="dqfd-idm", label_confidence=0.5),
     # The study's arms of the paper's method (results/study.md).
