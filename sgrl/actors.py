@@ -13,6 +13,7 @@ given both, so `restore` rebuilds it exactly after a restart.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
@@ -266,6 +267,26 @@ class EnvGroup:
             self.pool.shutdown(wait=False, cancel_futures=True)
 
 
+@dataclasses.dataclass
+class Carry:
+    """What acting carries from one environment step to the next, per row (a seed's
+    environment): a transition waiting for its guidance reward (``pending``, with its
+    ``action`` and ``reward``), and the step's state and sub-goal in the guidance reward's
+    space (``phi``, ``g``: [S, k, ...] on the learner's devices; None before the first
+    step, and for agents without guidance). The actor saves and restores it with each
+    checkpoint (``Actor.state_dict``)."""
+
+    pending: np.ndarray  # bool[R]
+    action: np.ndarray  # i32[R]
+    reward: np.ndarray  # f32[R]
+    phi: Any = None
+    g: Any = None
+
+    @classmethod
+    def empty(cls, rows: int) -> Carry:
+        return cls(np.zeros(rows, bool), np.zeros(rows, np.int32), np.zeros(rows, np.float32))
+
+
 class Actor:
     """Acting for this process's seeds: one step of each seed's k training environments,
     stored in the replay, and the state that acting carries from one step to the next.
@@ -273,10 +294,10 @@ class Actor:
     Each transition is written to the replay once, complete. A memory agent's guidance
     reward r^i of a transition needs the state the transition arrives in, in the guidance
     reward's space, which the next step's act call computes: the actor holds such a
-    transition (its action and reward, `pending`) with the previous step's φ and g
-    (`prev_phi`, `prev_g`, [S, k, ...] on the learner's devices) and writes it once that
-    call has returned. A final state is never acted on, so it is encoded at once
-    (`learner.guide_state`) and the episode's last transition is written in its own step.
+    transition (its action and reward) with the previous step's φ and g in its ``Carry``
+    (``self.carry``) and writes it once that call has returned. A final state is never
+    acted on, so it is encoded at once (`learner.guide_state`) and the episode's last
+    transition is written in its own step.
     Agents without guidance write every transition in the step that makes it.
 
     Args:
@@ -295,10 +316,7 @@ class Actor:
         self.k = envs.streams
         R = len(envs)
         self.seed_of_row = np.repeat(np.arange(R // self.k), self.k)
-        self.pending = np.zeros(R, bool)
-        self.pending_action = np.zeros(R, np.int32)
-        self.pending_reward = np.zeros(R, np.float32)
-        self.prev_phi = self.prev_g = None
+        self.carry = Carry.empty(R)
 
     def streams(self, rows: np.ndarray) -> np.ndarray:
         """[S * k, ...] host rows -> [S, k, ...], the learner's layout."""
@@ -318,27 +336,26 @@ class Actor:
             step `counter + j`).
           stats: the epoch's `sgrl.train.EpochStats`, which the step adds to.
         """
-        envs, mesh, learner = self.envs, self.mesh, self.learner
+        envs, mesh, learner, carry = self.envs, self.mesh, self.learner, self.carry
         with self.timed("act_time"):
             actions, aux = learner.act(params, memory, mesh.shard(self.streams(envs.obs)),
                                        keys, counter, epsilon)
             # (Conditions on seeds are agreed across processes: every process must launch
             # the same jitted programs in the same order. With one process `any` is free.)
-            held = learner.uses_memory and mesh.any(self.pending.any())
+            held = learner.uses_memory and mesh.any(carry.pending.any())
             if held:
-                r_i = self._guidance(params, self.prev_phi, aux["guide_x"], self.prev_g)
+                r_i = self._guidance(params, carry.phi, aux["guide_x"], carry.g)
             actions = mesh.local(actions).reshape(-1)
         if held:  # (host work: outside act_time)
-            self._write(self.pending_action, self.pending_reward, r_i, self.pending,
-                        envs.obs, stats)
+            self._write(carry.action, carry.reward, r_i, carry.pending, envs.obs, stats)
         with self.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs.step(actions)
         np.add.at(stats.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
         if learner.uses_memory:
-            self.prev_phi, self.prev_g = aux["guide_x"], aux["guide_g"]
-            self.pending = ~ended
-            self.pending_action[:], self.pending_reward[:] = actions, reward
+            self.carry = Carry(pending=~ended, action=actions.astype(np.int32),
+                               reward=reward.astype(np.float32), phi=aux["guide_x"],
+                               g=aux["guide_g"])
             r_i = np.zeros_like(reward)
             if mesh.any(ended.any()):  # the final state is never acted on: encode it
                 x_final = learner.guide_state(params, memory,
@@ -374,10 +391,10 @@ class Actor:
     def state_dict(self) -> dict[str, Any]:
         """JSON-able; the keys of a checkpoint's host record."""
         local = lambda x: None if x is None else self.mesh.local(x).tolist()  # noqa: E731
-        return {"train_envs": self.envs.host_state(), "pending": self.pending.tolist(),
-                "pending_action": self.pending_action.tolist(),
-                "pending_reward": self.pending_reward.tolist(),
-                "prev_phi": local(self.prev_phi), "prev_g": local(self.prev_g)}
+        c = self.carry
+        return {"train_envs": self.envs.host_state(), "pending": c.pending.tolist(),
+                "pending_action": c.action.tolist(), "pending_reward": c.reward.tolist(),
+                "prev_phi": local(c.phi), "prev_g": local(c.g)}
 
     def load_state_dict(self, host: dict[str, Any]) -> None:
         """Puts the environments and the carried state back (`EnvGroup.restore`).
@@ -395,15 +412,15 @@ class Actor:
                 "cannot resume exactly here: train into a new --run-dir, or resume it with "
                 "the sgrl that wrote it (its commit is in the run's log)")
         self.envs.restore(host["train_envs"])
-        self.pending = pending
+        carry = Carry.empty(len(pending))
+        carry.pending = pending
         if "pending_action" in host:
-            self.pending_action[:] = host["pending_action"]
-            self.pending_reward[:] = host["pending_reward"]
-        if host["prev_phi"] is None:
-            self.prev_phi = self.prev_g = None
-            return
-        # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
-        S = len(self.envs) // self.k
-        as_f32 = lambda x: np.reshape(np.asarray(x, np.float32), (S, self.k, -1))  # noqa: E731
-        self.prev_phi, self.prev_g = self.mesh.shard((as_f32(host["prev_phi"]),
-                                                      as_f32(host["prev_g"])))
+            carry.action[:] = host["pending_action"]
+            carry.reward[:] = host["pending_reward"]
+        if host["prev_phi"] is not None:
+            # [S, k, ...] (checkpoints from before envs_per_seed hold [S, ...]: k = 1).
+            S = len(self.envs) // self.k
+            as_f32 = lambda x: np.reshape(np.asarray(x, np.float32), (S, self.k, -1))  # noqa: E731
+            carry.phi, carry.g = self.mesh.shard((as_f32(host["prev_phi"]),
+                                                  as_f32(host["prev_g"])))
+        self.carry = carry

@@ -81,8 +81,8 @@ def test_each_transition_is_written_once_complete_with_its_guidance(tmp_path, ex
         stored = int(replay.valid.sum())
         episodes = sum(len(r) for r in run.stats.train_returns)
         assert episodes >= 1, "no episode ended: the final-state path is not exercised"
-        assert stored + int(actor.pending.sum()) == 48  # every step once: stored or held
-        assert actor.pending.sum() == 2  # (neither episode ends at the last step here)
+        assert stored + int(actor.carry.pending.sum()) == 48  # every step once: stored or held
+        assert actor.carry.pending.sum() == 2  # (neither episode ends at the last step here)
         assert run.stats.guidance_count == stored
 
         def aux_of(frame):
