@@ -88,6 +88,8 @@ REGISTRY: dict[str, Agent] = _entries(
          "balanced accuracy on the agent's batch", base="dqfd-idm", imitation_trust="kappa"),
     _row("dqfd-idm-kappa-noln", "dqfd-idm-kappa without the LayerNorm on φ",
          base="dqfd-idm-kappa", phi_norm="none"),
+    _row("dqfd-idm-quarter", "dqfd-idm with a quarter of a batch of expert pairs per "
+         "update (a cheaper form)", base="dqfd-idm", imitation_pairs=0.25),
     _row("dqfd-idm-conf50", "dqfd-idm, an expert state imitated only where the inverse "
          "model gives its label probability ≥ ½", base="dqfd-idm", label_confidence=0.5),
     # The study's arms of the paper's method (results/study.md).

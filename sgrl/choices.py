@@ -114,6 +114,10 @@ class Method:
     On basic (TD errors of tens) c ≈ 1 and nothing changes; on defend_center (errors of
     ~0.2) the margin loss no longer outweighs TD several times over
     (results/study_notes_beyond.md)."""
+    imitation_pairs: float = 0.5
+    """Expert pairs the margin loss reads per update, as a fraction of the batch ("idm";
+    at least one): half a batch (32 of 64) by default; fewer cost less (each is an
+    inverse-model forward and an encoder forward and backward)."""
     imitation_trust: str = "none"
     """How far the margin loss trusts the inverse model's labels ("idm";
     ``IMITATION_TRUSTS``): "none" (λ as it is), or "kappa", λ κ with κ the inverse model's

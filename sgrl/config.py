@@ -246,6 +246,8 @@ def _check(cfg: Config) -> None:
          f"must be one of {IMITATION_TRUSTS}"),
         (cfg.imitation_trust == "none" or cfg.imitation == "idm", "imitation_trust",
          "weighs the inverse model's imitation: it needs --imitation idm (--agent dqfd-idm)"),
+        (0 < cfg.imitation_pairs <= 1, "imitation_pairs",
+         "must lie in (0, 1] (a fraction of --batch-size)"),
         (0 <= cfg.label_confidence < 1, "label_confidence",
          "must lie in [0, 1) (0: every labelled expert state is imitated)"),
         (cfg.label_confidence == 0 or cfg.imitation == "idm", "label_confidence",

@@ -476,7 +476,8 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     the large-margin loss on expert states labelled by that model, its margin
     ``scale · cfg.margin`` (``imitation_scale``).
 
-    The expert pairs, half a batch, are drawn inside the update, uniformly over the
+    The expert pairs, ``cfg.imitation_pairs`` of a batch (half by default), are drawn
+    inside the update, uniformly over the
     memory's allowed pairs, with ``fold_in(state.key, state.step)``: a function of the
     seed and the step. Gradients: the inverse-dynamics loss trains its own network
     only; the labels are constants; the margin loss reaches the Q head, and φ unless
@@ -505,7 +506,7 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
         memory = memory.replace(mask=memory.mask & pairs_with_successor(memory.pairs,
                                                                         memory.frames.shape[0]))
     pairs = draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory,
-                              max(1, batch.obs.shape[0] // 2))
+                              max(1, int(batch.obs.shape[0] * cfg.imitation_pairs)))
     s_e = memory.frames[pairs[:, 0]]
     e, e_last = idm_inputs(s_e, memory.frames[pairs[:, 1]],
                            memory.frames[pairs[:, 1] + 1] if three else None)

@@ -241,5 +241,10 @@ def test_an_agent_is_one_entry_of_the_registry():
         resolve(Config(agent="ours-no-guidance", shaping="disc"))
     with pytest.raises(ConfigError, match="unknown agent 'nosuch'; choose one of ours, dqn"):
         resolve(Config(agent="nosuch"))
+    assert resolve(Config(agent="dqfd-idm-quarter")).imitation_pairs == 0.25
+    with pytest.raises(ConfigError, match="--imitation-pairs must lie in"):
+        resolve(Config(agent="dqfd-idm", imitation_pairs=0.0))
+    with pytest.raises(ConfigError, match="--imitation-trust weighs the inverse model"):
+        resolve(Config(agent="dqn", imitation_trust="kappa"))
     with pytest.raises(ConfigError, match="--shaping-weight must be >= 0"):
         resolve(Config(agent="beyond-disc", shaping_weight=-1.0))

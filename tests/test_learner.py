@@ -471,6 +471,26 @@ def test_imitation_decay_takes_the_margin_loss_out_linearly(memory):
             rel=1e-5)
 
 
+def test_imitation_pairs_sets_how_many_expert_pairs_the_margin_loss_reads(memory):
+    """With one pair per update (imitation_pairs = 1/B), the margin loss is DQfD's loss of
+    the one pair drawn with fold_in(key, step), labelled by the inverse model."""
+    cfg = dataclasses.replace(IDM, imitation_pairs=1 / B)
+    state = init(jax.random.key(28), cfg, SHAPE)
+    batch = make_batch(np.random.default_rng(28))
+    _, m = jax.jit(learner.make_loss(cfg))(state.params, state, batch, memory)
+    pair = learner.draw_expert_pairs(jax.random.fold_in(state.key, state.step), memory, 1)[0]
+    s_e, s_e1 = memory.frames[pair[0]][None], memory.frames[pair[1]][None]
+    label = jnp.argmax(learner._idm(cfg).apply(state.params["idm"], s_e, s_e1), -1)[0]
+    q_e = learner._head(cfg).apply(state.params["q"], learner.encoder(cfg).apply(
+        state.params["encoder"], s_e))[0]
+    expected = losses.large_margin_loss(q_e, label.astype(jnp.int32), cfg.margin)
+    assert float(m["margin_loss"]) == pytest.approx(float(expected), rel=1e-5, abs=1e-6)
+    _, half = jax.jit(learner.make_loss(dataclasses.replace(IDM, imitation_pairs=0.5)))(
+        state.params, state, batch, memory)
+    _, default = jax.jit(learner.make_loss(IDM))(state.params, state, batch, memory)
+    assert float(half["margin_loss"]) == float(default["margin_loss"])  # B // 2 pairs
+
+
 def test_label_trust_is_balanced_accuracy_with_chance_removed():
     assert float(losses.label_trust(jnp.float32(1.0), 4)) == 1.0
     assert float(losses.label_trust(jnp.float32(0.25), 4)) == 0.0  # chance: 1/C
