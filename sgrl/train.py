@@ -238,7 +238,12 @@ class ExpertBatches:
 
 # ------------------------------------------------------------------------- the run
 class Run:
-    """One training run of S seeds: its environments, buffers, learner and counters."""
+    """One training run of S seeds: its environments, buffers, learner and counters.
+
+    `train` drives it one environment step at a time: ``collect`` (act, store in the
+    replay), ``learn`` (the updates that step called for), and at an epoch's end
+    ``finish_epoch`` (evaluate, track the best models, log), then ``save``.
+    """
 
     def __init__(self, cfg: Config, env_fn=None):
         self.cfg = cfg
@@ -273,7 +278,6 @@ class Run:
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)
         state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
         self.state, self.act_keys, self.eval_keys = mesh.put((state, act_keys, eval_keys))
-        self.timers = dict.fromkeys(TIMERS, 0.0)
         self.actor = Actor(train_envs, self.replay, self.learner, mesh, self.timed)
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
         self.t = 0  # environment steps per seed (of all its k environments)
@@ -284,11 +288,14 @@ class Run:
 
     def _new_epoch_accumulators(self) -> None:
         self.stats = EpochStats(len(self.seeds), self.lcfg.num_actions)
+        self.timers = dict.fromkeys(TIMERS, 0.0)
 
-    def act_step(self) -> None:
-        """One step of each seed's k environments, stored in the replay (`Actor.step`)."""
+    def collect(self) -> None:
+        """One step of each seed's k environments, stored in the replay (`Actor.step`);
+        the step counter `t` moves on by k."""
         eps = epsilon(self.cfg, self.t // self.cfg.steps_per_epoch)
         self.actor.step(self.state.params, self.memory, self.act_keys, self.t, eps, self.stats)
+        self.t += self.k
 
     # --------------------------------------------------------------- learning
     def learn(self) -> None:
@@ -390,6 +397,20 @@ class Run:
         return play_episodes(self.eval_envs, self.eval_seeds, act, self.mesh.any)
 
     # --------------------------------------------------------------- logging
+    def finish_epoch(self, epoch: int, epoch_start: float, start: float,
+                     log: MetricsLog) -> list[dict[str, Any]]:
+        """Evaluates, tracks the best models, writes the epoch's lines (every seed's) to
+        `log` and starts the next epoch's accumulators; returns the lines."""
+        with self.timed("eval_time"):
+            eval_returns = self.evaluate(epoch)
+        self.best.track(epoch, eval_returns, self.state.params, self.mesh)
+        now = time.perf_counter()
+        lines = self.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
+        lines = [line for part in self.mesh.gather_json(lines) for line in part]  # all seeds
+        self._new_epoch_accumulators()
+        log.write(lines)
+        return lines
+
     def epoch_lines(self, epoch: int, eval_returns, epoch_time: float,
                     wall_time: float) -> list[dict[str, Any]]:
         """The metrics lines of a finished epoch, one per seed."""
@@ -542,13 +563,12 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
                     epoch_start = time.perf_counter()
                     if run.learner.uses_memory and cfg.memory_refresh == 0:
                         run.refresh_memory()
-                run.act_step()
-                run.t += run.k
+                run.collect()
                 run.learn()
                 bar.update(task, completed=run.t)
                 if run.t % spe:
                     continue
-                lines = _finish_epoch(run, epoch, epoch_start, start, log)
+                lines = run.finish_epoch(epoch, epoch_start, start, log)
                 if progress_fn is not None:
                     progress_fn(epoch, lines)
                 bar.update(task, description=f"epoch {epoch + 1} eval "
@@ -566,21 +586,6 @@ def train(cfg: Config, env_fn=None, progress_fn=None) -> tuple[Any, list[dict[st
         if report is not None:
             report.close()
         run.close()
-
-
-def _finish_epoch(run: Run, epoch: int, epoch_start: float, start: float,
-                  log: MetricsLog) -> list[dict[str, Any]]:
-    """Evaluates, tracks the best models and writes the epoch's lines to metrics.jsonl."""
-    with run.timed("eval_time"):
-        eval_returns = run.evaluate(epoch)
-    run.best.track(epoch, eval_returns, run.state.params, run.mesh)
-    now = time.perf_counter()
-    lines = run.epoch_lines(epoch, eval_returns, now - epoch_start, now - start)
-    lines = [line for part in run.mesh.gather_json(lines) for line in part]  # all seeds
-    run._new_epoch_accumulators()
-    run.timers = dict.fromkeys(TIMERS, 0.0)
-    log.write(lines)
-    return lines
 
 
 class EpochReport:

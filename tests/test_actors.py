@@ -74,9 +74,8 @@ def test_each_transition_is_written_once_complete_with_its_guidance(tmp_path, ex
     try:
         run.actor.start()
         run.refresh_memory()  # (the memory's keys: as at the start of every epoch)
-        for t in range(0, 48, 2):  # 24 steps of both environments, no learning
-            run.t = t
-            run.act_step()
+        for _ in range(0, 48, 2):  # 24 steps of both environments, no learning
+            run.collect()
         params, replay, actor = run.state.params, run.replay, run.actor
         stored = int(replay.valid.sum())
         episodes = sum(len(r) for r in run.stats.train_returns)
