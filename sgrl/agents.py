@@ -90,6 +90,11 @@ REGISTRY: dict[str, Agent] = _entries(
          base="dqfd-idm-kappa", phi_norm="none"),
     _row("dqfd-idm-quarter", "dqfd-idm with a quarter of a batch of expert pairs per "
          "update (a cheaper form)", base="dqfd-idm", imitation_pairs=0.25),
+    _row("dqfd-idm-vf1", "dqfd-idm, an expert state imitated only where the agent's Q "
+         "rates its label within one margin of the best action", base="dqfd-idm",
+         value_filter=1.0),
+    _row("dqfd-idm-vf1-noln", "dqfd-idm-vf1 without the LayerNorm on φ", base="dqfd-idm-vf1",
+         phi_norm="none"),
     _row("dqfd-idm-conf50", "dqfd-idm, an expert state imitated only where the inverse "
          "model gives its label probability ≥ ½", base="dqfd-idm", label_confidence=0.5),
     # The study's arms of the paper's method (results/study.md).

@@ -126,6 +126,12 @@ class Method:
     inverse model that cannot yet tell the agent's own actions apart (κ ≈ 0 at the start
     of training) teaches nothing, so the agent starts as DQN; the imitation grows as the
     model earns it."""
+    value_filter: float = 0.0
+    """Leave an expert state out of the margin loss where the agent's own Q rates its
+    label more than this many margins (c m) below the best action, max_a Q(ŝ, a) −
+    Q(ŝ, â) > f · c · m ("idm"; 0: off; ``losses.value_consistent``). Imitation then
+    breaks the near ties of the agent's values and does not overturn what TD has
+    learned (corridor's MOVE_FORWARD)."""
     label_confidence: float = 0.0
     """Leave an expert state out of the margin loss unless the inverse model gives its
     label a probability of at least this ("idm"; 0: every labelled state counts). The

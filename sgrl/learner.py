@@ -485,7 +485,9 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     sg(φ) learns the labels ("bc_loss", its own gradient only) and the margin loss counts
     only the states ``imitation_kept`` keeps (the mean over all states: a state left out
     adds 0); with ``cfg.label_confidence``, only those whose label has at least that
-    probability under the inverse model. With ``cfg.imitation_trust = "kappa"`` it also
+    probability under the inverse model; with ``cfg.value_filter``, only those where the
+    agent's own Q does not rate the label far below its best action
+    (``losses.value_consistent``). With ``cfg.imitation_trust = "kappa"`` it also
     returns "idm_kappa", the inverse model's chance-corrected balanced accuracy on the
     agent's batch (``losses.label_trust``), by which the caller weighs the margin loss.
     """
@@ -524,6 +526,9 @@ def _idm_imitation(params, state: TrainState, batch: Batch, memory: Memory,
     if cfg.label_confidence > 0:
         kept = (jnp.max(jax.nn.softmax(logits_label), -1) >= cfg.label_confidence).astype(
             jnp.float32)
+    if cfg.value_filter > 0:
+        agree = losses.value_consistent(sg(q_e), label, cfg.value_filter * scale * cfg.margin)
+        kept = agree if kept is None else kept * agree
     if cfg.imitation_gate > 0:
         logits_e = PolicyHead(cfg.num_actions).apply(params["gate"], sg(phi_e))
         out["bc_loss"] = jnp.mean(jax.vmap(losses.bc_loss)(logits_e, label))

@@ -236,3 +236,23 @@ def label_trust(balanced_accuracy: jax.Array, num_classes: int) -> jax.Array:
     """
     chance = 1.0 / num_classes
     return jnp.clip((balanced_accuracy - chance) / (1.0 - chance), 0.0, 1.0)
+
+
+def value_consistent(q_tm1: jax.Array, a_tm1: jax.Array, tolerance: float | jax.Array) -> jax.Array:
+    """1 where the labelled action's value is within ``tolerance`` of the best one,
+    max_a Q(s, a) − Q(s, a_E) ≤ tolerance, else 0 (a value filter on imitation, after the
+    Q-filter of Nair et al. 2018: a label that the agent's own values rate far below its
+    greedy action is not imitated; one within the tolerance is, and the margin loss then
+    settles a near tie in the label's favour).
+
+    Args:
+      q_tm1: f32[B, A], Q of the labelled states (held constant by the caller).
+      a_tm1: i32[B], the labels.
+      tolerance: how far below the best action a label may lie (f32[] or a float).
+
+    Returns:
+      f32[B] of 0/1.
+    """
+    chex.assert_rank([q_tm1, a_tm1], [2, 1])
+    gap = jnp.max(q_tm1, -1) - jnp.take_along_axis(q_tm1, a_tm1[:, None], -1)[:, 0]
+    return (gap <= tolerance).astype(jnp.float32)

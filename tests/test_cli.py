@@ -246,5 +246,7 @@ def test_an_agent_is_one_entry_of_the_registry():
         resolve(Config(agent="dqfd-idm", imitation_pairs=0.0))
     with pytest.raises(ConfigError, match="--imitation-trust weighs the inverse model"):
         resolve(Config(agent="dqn", imitation_trust="kappa"))
+    with pytest.raises(ConfigError, match="--value-filter filters the inverse model"):
+        resolve(Config(agent="dqn", value_filter=1.0))
     with pytest.raises(ConfigError, match="--shaping-weight must be >= 0"):
         resolve(Config(agent="beyond-disc", shaping_weight=-1.0))

@@ -491,6 +491,29 @@ def test_imitation_pairs_sets_how_many_expert_pairs_the_margin_loss_reads(memory
     assert float(half["margin_loss"]) == float(default["margin_loss"])  # B // 2 pairs
 
 
+def test_value_consistent_keeps_labels_within_the_tolerance_of_the_best_action():
+    q = jnp.array([[1.0, 3.0, 2.0], [0.0, 0.0, 5.0]])
+    np.testing.assert_array_equal(losses.value_consistent(q, jnp.array([2, 2]), 0.5), [0, 1])
+    np.testing.assert_array_equal(losses.value_consistent(q, jnp.array([2, 0]), 1.0), [1, 0])
+    np.testing.assert_array_equal(losses.value_consistent(q, jnp.array([1, 2]), 0.0), [1, 1])
+
+
+def test_value_filter_leaves_out_the_labels_the_agents_values_reject(memory):
+    """A tolerance no gap exceeds keeps every state (the unfiltered margin loss); a zero
+    tolerance keeps only the states whose label is already Q's greedy action."""
+    state = init(jax.random.key(29), IDM, SHAPE)
+    batch = make_batch(np.random.default_rng(29))
+    _, m0 = jax.jit(learner.make_loss(IDM))(state.params, state, batch, memory)
+    wide = dataclasses.replace(IDM, value_filter=1e9)
+    _, m_wide = jax.jit(learner.make_loss(wide))(state.params, state, batch, memory)
+    assert float(m_wide["imitation_kept"]) == 1.0
+    assert float(m_wide["margin_loss"]) == pytest.approx(float(m0["margin_loss"]), rel=1e-6)
+    narrow = dataclasses.replace(IDM, value_filter=1e-12)
+    _, m_narrow = jax.jit(learner.make_loss(narrow))(state.params, state, batch, memory)
+    assert 0.0 <= float(m_narrow["imitation_kept"]) < 1.0
+    assert float(m_narrow["margin_loss"]) < float(m0["margin_loss"])
+
+
 def test_label_trust_is_balanced_accuracy_with_chance_removed():
     assert float(losses.label_trust(jnp.float32(1.0), 4)) == 1.0
     assert float(losses.label_trust(jnp.float32(0.25), 4)) == 0.0  # chance: 1/C
