@@ -36,7 +36,7 @@ from sgrl import agents
 from sgrl.config import AGENTS
 from sgrl.tasks import TASK_NAMES
 
-# The baselines first, then every agent of `sgrl.config.AGENT_TABLE` in its order.
+# The baselines first, then every agent of the registry (`sgrl.agents.REGISTRY`) in its order.
 AGENT_ORDER = ("dqn", "lfd", *(a for a in AGENTS if a not in ("dqn", "lfd")))
 # docs/design.md, "Paper Table 1 (game score, best model)".
 PAPER_TABLE1 = {

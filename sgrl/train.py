@@ -299,7 +299,7 @@ class Run:
 
     # --------------------------------------------------------------- learning
     def learn(self) -> None:
-        """The updates the last `act_step` called for — one per `update_every` environment
+        """The updates the last `collect` called for — one per `update_every` environment
         steps it crossed (k steps, one per environment) — once each seed's buffer holds a
         batch. (The buffer does not change between them: it is checked once.)"""
         ue, cfg = self.cfg.update_every, self.cfg
