@@ -42,6 +42,7 @@ import tyro
 from experiments import cli, stats, study_grid
 from experiments.report import ANCHORS, digits_of
 from experiments.study_grid import STAGES
+from sgrl.logs import read_metrics
 from sgrl.tasks import TASK_NAMES
 
 SEEDS = tuple(STAGES["final"])
@@ -134,8 +135,7 @@ def load_final_units(results: Path, freeze: dict[str, Any], frozen: str | None,
                 if not (d / "unit.json").exists():
                     continue
                 info = json.loads((d / "unit.json").read_text())
-                lines = sorted((json.loads(x) for x in (d / "metrics.jsonl").read_text()
-                                .splitlines() if x.strip()), key=lambda m: m["epoch"])
+                lines = sorted(read_metrics(d / "metrics.jsonl"), key=lambda m: m["epoch"])
                 curve = [m["eval_return_mean"] for m in lines]
                 u = dict(task=task, arm=arm, seed=seed, commit=info.get("commit"),
                          curve=curve, auc=float(np.mean(curve)),

@@ -18,6 +18,7 @@ difference this n and spread would detect with 80% power.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -80,6 +81,14 @@ def monte_carlo_floor(reps: int = PERM_REPS) -> float:
     return 2.0 / (reps + 1)
 
 
+@functools.lru_cache(maxsize=8)
+def _splits(n: int, na: int) -> np.ndarray:
+    """i32[C(n, na), na]: every choice of na of n indices (the report asks for the same
+    sizes many times: built once)."""
+    return np.fromiter(itertools.chain.from_iterable(itertools.combinations(range(n), na)),
+                       dtype=np.int32, count=math.comb(n, na) * na).reshape(-1, na)
+
+
 def exact_permutation_p(a, b) -> float:
     """Two-sided exact permutation p of mean(a) − mean(b) over all C(n_a + n_b, n_a) ways
     to split the pooled values into groups of n_a and n_b: twice the smaller tail share,
@@ -91,9 +100,7 @@ def exact_permutation_p(a, b) -> float:
     p ≥ 2/C(n_a + n_b, n_a)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     x, na, n = np.concatenate([a, b]), len(a), len(a) + len(b)
-    combos = np.fromiter(itertools.chain.from_iterable(itertools.combinations(range(n), na)),
-                         dtype=np.int32, count=math.comb(n, na) * na).reshape(-1, na)
-    sum_a = x[combos].sum(1)
+    sum_a = x[_splits(n, na)].sum(1)
     diffs = sum_a / na - (x.sum() - sum_a) / (n - na)
     observed = a.mean() - b.mean()
     tol = 1e-9 * max(1.0, abs(observed))

@@ -208,15 +208,14 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     arms = parse_list(args.arms, ARMS, "arm")
     if args.stage not in STAGES:
         raise ConfigError(f"unknown stage {args.stage!r}; choose from {', '.join(STAGES)}")
-    if args.stage == "final" or (args.seeds and any(
-            s.strip().isdigit() and int(s) in STAGES["final"] for s in args.seeds.split(","))):
-        _check_final(arms)
     check_evaluation(args.eval_episodes, args.selfteach_states, args.selfteach_steps)
     try:
         seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
                  else list(STAGES[args.stage]))
     except ValueError:
         raise ConfigError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if args.stage == "final" or any(s in STAGES["final"] for s in seeds):
+        _check_final(arms)
     units = [(t, a, s) for t in tasks for s in seeds for a in arms]
     configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
                               expert_dir=Path(args.expert_dir)) for u in units}

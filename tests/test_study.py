@@ -503,3 +503,17 @@ def test_bc_probe_holds_out_the_last_episodes_and_clones_the_expert(expert_file,
         dataclasses.replace(cfg, expert=str(tmp_path / "gone.npz")))))
     with pytest.raises(SystemExit, match="bc_probe: .*gone.npz: no such expert dataset"):
         bc_probe.probe(bc_probe.Args(str(run)))
+
+
+def test_dev_table_reads_the_development_seeds_against_dqn(tmp_path):
+    from experiments import dev_table
+
+    for seed in (0, 1, 2, 12):  # seed 12 is a confirmation unit: not in the table
+        _write_unit(tmp_path, "basic", "dqn", seed, [0.0] * 12 + [float(seed)] * 8)
+        _write_unit(tmp_path, "basic", "arm", seed, [10.0 + seed] * 20)
+    out = dev_table.rows("basic", ["dqn", "arm"], tmp_path)
+    assert out[2].startswith("| `dqn` | 0, 1, 2 | 0, 0, 1 |")
+    d = stats.difference([10.0, 11.0, 12.0], [0.0, 0.4, 0.8])
+    lo, hi = d["welch_ci95"]
+    assert f"| 10, 11, 12 | 11 | 11 | {d['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}]" in out[3]
+    assert "(n 3/3)" in out[3]
