@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from sgrl import seeding
+from sgrl.epoch import EpochStats, Timers
 
 EnvFn = Callable[[], Any]
 MAX_RESTARTS = 3  # consecutive engine failures of one call before the run gives up
@@ -306,13 +307,13 @@ class Actor:
       learner: the run's jitted functions (`sgrl.compiled.Learner`: `act`, `guidance`,
         `guide_state`, `uses_memory`).
       mesh: the run's `sgrl.parallel.SeedMesh`.
-      timed: `timed(name)`, a context manager that adds a block's wall time to the
-        run's timer `name` ("act_time", "env_time").
+      timers: the run's `sgrl.epoch.Timers`; the step times its blocks as
+        "act_time" and "env_time".
     """
 
-    def __init__(self, envs: EnvGroup, replay, learner, mesh, timed):
+    def __init__(self, envs: EnvGroup, replay, learner, mesh, timers: Timers):
         self.envs, self.replay, self.learner, self.mesh = envs, replay, learner, mesh
-        self.timed = timed
+        self.timers = timers
         self.k = envs.streams
         R = len(envs)
         self.seed_of_row = np.repeat(np.arange(R // self.k), self.k)
@@ -327,17 +328,18 @@ class Actor:
         self.envs.reset_all()
         self.replay.start(self.envs.obs)
 
-    def step(self, params, memory, keys, counter: int, epsilon: float, stats) -> None:
+    def step(self, params, memory, keys, counter: int, epsilon: float,
+             stats: EpochStats) -> None:
         """One ε-greedy step of every environment, stored in the replay.
 
         Args:
           params, memory, keys: the learner's [S] parameters, memory and acting keys.
           counter: the environment step (environment j of a seed acts with the key of
             step `counter + j`).
-          stats: the epoch's `sgrl.train.EpochStats`, which the step adds to.
+          stats: the epoch's `sgrl.epoch.EpochStats`, which the step adds to.
         """
         envs, mesh, learner, carry = self.envs, self.mesh, self.learner, self.carry
-        with self.timed("act_time"):
+        with self.timers.timed("act_time"):
             actions, aux = learner.act(params, memory, mesh.shard(self.streams(envs.obs)),
                                        keys, counter, epsilon)
             # (Conditions on seeds are agreed across processes: every process must launch
@@ -348,7 +350,7 @@ class Actor:
             actions = mesh.local(actions).reshape(-1)
         if held:  # (host work: outside act_time)
             self._write(carry.action, carry.reward, r_i, carry.pending, envs.obs, stats)
-        with self.timed("env_time"):
+        with self.timers.timed("env_time"):
             next_obs, reward, term, trunc, finished = envs.step(actions)
         np.add.at(stats.action_counts, (self.seed_of_row, actions), 1)
         ended = term | trunc
@@ -366,7 +368,7 @@ class Actor:
             self.replay.add(actions, reward, np.zeros_like(reward), term, trunc, next_obs)
         for i in np.flatnonzero(ended):
             stats.train_returns[self.seed_of_row[i]].append(float(finished[i]))
-        with self.timed("env_time"):
+        with self.timers.timed("env_time"):
             envs.reset_rows(np.flatnonzero(ended))
         if ended.any():
             self.replay.start(envs.obs, ended)

@@ -12,6 +12,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sgrl import learner as L
 from sgrl import parallel, subgoals
@@ -69,6 +70,19 @@ class Learner:
         if self.uses_memory:
             chosen = jax.vmap(L.make_chosen(lcfg), in_axes=(0, 0, axes))
             self.chosen = jax.jit(mesh.shard_map(chosen, (0, 0, axes), 0))
+        self.mesh = mesh
+
+    def policy(self, params, memory: subgoals.Memory, keys, first_step: int,
+               epsilon: float):
+        """``act(obs u8[S, h, w, 1], step) -> actions i32[S]``, one environment per seed
+        (the evaluation loop's `sgrl.evaluation.play_episodes`): ε-greedy with the key of
+        step ``first_step + step``, on this process's seeds."""
+        def act(obs: np.ndarray, step: int) -> np.ndarray:
+            actions, _ = self.act(params, memory, self.mesh.shard(obs[:, None]), keys,
+                                  first_step + step, epsilon)
+            return self.mesh.local(actions)[:, 0]
+
+        return act
 
 
 def finite_or_unchanged(update):

@@ -13,7 +13,6 @@ so a killed run resumes to the same metrics, line for line.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -33,6 +32,7 @@ from sgrl.actors import Actor, EnvGroup
 from sgrl.checkpoint import Checkpointer
 from sgrl.compiled import Learner, select_seeds
 from sgrl.config import Config, resolve
+from sgrl.epoch import EpochStats, Timers
 from sgrl.evaluation import play_episodes
 from sgrl.logs import MetricsLog, TensorBoard, plot_curves
 from sgrl.runs import (
@@ -47,9 +47,6 @@ from sgrl.runs import (
 # finished run by more epochs, or turning the plot off, does not change what was done.
 # The device count changes float rounding only (docs/scale.md).
 RESUMABLE_FIELDS = ("epochs", "plot", "keep_checkpoints", "devices")
-# Where an epoch's wall time goes; `host_time` in metrics.jsonl is the rest (replay
-# sampling and writes, guidance bookkeeping, logging, Python).
-TIMERS = ("env_time", "act_time", "update_time", "refresh_time", "eval_time")
 
 
 class Stopped(Exception):
@@ -125,56 +122,6 @@ def _write_atomic(path: Path, text: str) -> None:
 def epsilon(cfg: Config, epoch: int) -> float:
     """ε of an epoch: eps_start × eps_decay^epoch, floored at eps_min."""
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay**epoch)
-
-
-@dataclasses.dataclass
-class EpochStats:
-    """One epoch's accumulators for this process's S seeds, what its metrics lines
-    average; they save and restore themselves (a checkpoint can fall mid-epoch).
-
-    Attributes:
-      update_metrics: each update's metrics ([S] arrays), in order.
-      train_returns: per seed, the returns of the training episodes that ended.
-      guidance_sum, guidance_count: the guidance rewards stored (sum per seed, count).
-      action_counts: i64[S, A], the training actions taken.
-      refresh_changed: per seed, the fraction of chosen pairs that the epoch's first
-        memory refresh changed (None until it ran).
-    """
-
-    num_seeds: int
-    num_actions: int
-    update_metrics: list[dict[str, Any]] = dataclasses.field(init=False)
-    train_returns: list[list[float]] = dataclasses.field(init=False)
-    guidance_sum: np.ndarray = dataclasses.field(init=False)
-    guidance_count: int = dataclasses.field(init=False)
-    action_counts: np.ndarray = dataclasses.field(init=False)
-    refresh_changed: list[float] | None = dataclasses.field(init=False)
-
-    def __post_init__(self):
-        S = self.num_seeds
-        self.update_metrics, self.train_returns = [], [[] for _ in range(S)]
-        self.guidance_sum, self.guidance_count = np.zeros(S), 0
-        self.action_counts = np.zeros((S, self.num_actions), np.int64)
-        self.refresh_changed = None
-
-    def state_dict(self) -> dict[str, Any]:
-        """JSON-able; the keys of a checkpoint's host record."""
-        return {"update_metrics": [{k: np.asarray(v).tolist() for k, v in m.items()}
-                                   for m in self.update_metrics],
-                "train_returns": self.train_returns,
-                "guidance_sum": self.guidance_sum.tolist(), "guidance_count": self.guidance_count,
-                "action_counts": self.action_counts.tolist(),
-                "refresh_changed": self.refresh_changed}
-
-    def load_state_dict(self, host: dict[str, Any]) -> None:
-        self.update_metrics = [{k: np.asarray(v, np.float32) for k, v in m.items()}
-                               for m in host["update_metrics"]]
-        self.train_returns = host["train_returns"]
-        self.guidance_sum = np.asarray(host["guidance_sum"])
-        self.guidance_count = host["guidance_count"]
-        if "action_counts" in host:  # (absent from checkpoints older than the diagnostics)
-            self.action_counts = np.asarray(host["action_counts"], np.int64)
-            self.refresh_changed = host["refresh_changed"]
 
 
 class BestModels:
@@ -278,7 +225,8 @@ class Run:
             [jax.random.split(jax.random.key(s), 3) for s in self.all_seeds], axis=1)
         state = jax.vmap(lambda k: L.init(k, self.lcfg, self.obs_shape))(k_init)
         self.state, self.act_keys, self.eval_keys = mesh.put((state, act_keys, eval_keys))
-        self.actor = Actor(train_envs, self.replay, self.learner, mesh, self.timed)
+        self.timers = Timers()
+        self.actor = Actor(train_envs, self.replay, self.learner, mesh, self.timers)
         self.checkpointer = Checkpointer(self.run_dir, cfg.keep_checkpoints)
         self.t = 0  # environment steps per seed (of all its k environments)
         self.updates = 0
@@ -288,7 +236,7 @@ class Run:
 
     def _new_epoch_accumulators(self) -> None:
         self.stats = EpochStats(len(self.seeds), self.lcfg.num_actions)
-        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self.timers.reset()
 
     def collect(self) -> None:
         """One step of each seed's k environments, stored in the replay (`Actor.step`);
@@ -317,7 +265,7 @@ class Run:
             self.refresh_memory()
         batch = (self.replay.sample(cfg.batch_size) if self.expert is None
                  else self.expert.sample(cfg.batch_size, cfg.n_step))
-        with self.timed("update_time"):
+        with self.timers.timed("update_time"):
             self.state, metrics, finite = self.learner.update(self.state,
                                                               self.mesh.shard(batch),
                                                               self.memory)
@@ -340,7 +288,7 @@ class Run:
             # The epoch's first refresh: which chosen pairs of a batch of states it changes.
             probe = self.mesh.shard(self.diagnostic_batch(tag=1).obs)
             before = self.mesh.local(self.learner.chosen(self.state.params, probe, self.memory))
-        with self.timed("refresh_time"):
+        with self.timers.timed("refresh_time"):
             self.memory = self.learner.refresh(self.state.params, self.memory)
             jax.block_until_ready(self.memory.cache)
         if probe is not None:
@@ -362,15 +310,6 @@ class Run:
                                     self.memory)
         return {k: np.asarray(v) for k, v in self.mesh.local(out).items()}
 
-    @contextlib.contextmanager
-    def timed(self, name: str):
-        """Adds the wall time of the block to `timers[name]` (reported, never read)."""
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.timers[name] += time.perf_counter() - t0
-
     def _non_finite(self, bad: np.ndarray) -> None:
         seeds = [self.all_seeds[i] for i in np.flatnonzero(bad)]
         where = f"update {self.updates} (environment step {self.t}) of seed(s) {seeds}"
@@ -388,12 +327,8 @@ class Run:
     # ------------------------------------------------------------- evaluation
     def evaluate(self, epoch: int) -> list[list[float]]:
         """The same `eval_episodes` episodes per seed, played ε-greedily (eval_epsilon)."""
-        def act(obs, step):
-            actions, _ = self.learner.act(self.state.params, self.memory,
-                                          self.mesh.shard(obs[:, None]), self.eval_keys,
-                                          epoch * 1_000_000 + step, self.cfg.eval_epsilon)
-            return self.mesh.local(actions)[:, 0]
-
+        act = self.learner.policy(self.state.params, self.memory, self.eval_keys,
+                                  epoch * 1_000_000, self.cfg.eval_epsilon)
         return play_episodes(self.eval_envs, self.eval_seeds, act, self.mesh.any)
 
     # --------------------------------------------------------------- logging
@@ -401,7 +336,7 @@ class Run:
                      log: MetricsLog) -> list[dict[str, Any]]:
         """Evaluates, tracks the best models, writes the epoch's lines (every seed's) to
         `log` and starts the next epoch's accumulators; returns the lines."""
-        with self.timed("eval_time"):
+        with self.timers.timed("eval_time"):
             eval_returns = self.evaluate(epoch)
         self.best.track(epoch, eval_returns, self.state.params, self.mesh)
         now = time.perf_counter()
@@ -446,7 +381,8 @@ class Run:
             line.update(epoch_time=epoch_time, wall_time=wall_time,
                         env_steps_per_s=env_steps * cfg.seeds / epoch_time,
                         updates_per_s=len(stats.update_metrics) * cfg.seeds / epoch_time,
-                        host_time=epoch_time - sum(self.timers.values()), **self.timers)
+                        host_time=epoch_time - sum(self.timers.seconds.values()),
+                        **self.timers.seconds)
             lines.append(line)
         return lines
 

@@ -10,10 +10,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # docs/interfaces.md's layers as one order: a module imports only modules before it.
 # A package's __init__ is its own name ("kernels"), its modules are "kernels.native" etc.
-ORDER = ("tasks", "choices", "agents", "batch", "seeding", "allocator", "reaper",
+ORDER = ("tasks", "choices", "agents", "batch", "epoch", "seeding", "allocator", "reaper",
          "checkpoint", "logs", "networks", "subgoals", "losses", "learner",
          "kernels.native", "kernels.convs", "kernels", "kernels.__main__", "config",
-         "parallel", "compiled", "datasets", "envs", "scripted", "actors", "replay",
+         "parallel", "compiled", "datasets", "envs", "scripted", "replay", "actors",
          "runs", "evaluation", "selfteach", "experts", "train")
 METHOD = ("networks", "subgoals", "losses", "learner")
 METHOD_THIRD_PARTY = {"jax", "flax", "optax", "chex", "numpy"}
@@ -121,3 +121,66 @@ def test_the_replay_imports_no_jax():
             "bad = [m for m in ('jax', 'flax', 'optax', 'chex') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+
+
+def test_one_training_step_calls_down_the_layers_only(tmp_path, expert_file):
+    """Following environment steps of a real run (`ours`: acting, guidance, the replay,
+    the memory refresh, updates, an epoch's end) from frame to replay to update to
+    metrics, every call from one sgrl module into another goes down ORDER: no module
+    calls back into one above it (a callback handed down counts as a call up)."""
+    import dataclasses
+    import sys
+
+    from sgrl import parallel
+    from sgrl.config import preset, resolve
+    from sgrl.logs import MetricsLog
+    from sgrl.train import Run
+
+    spe = 24
+    cfg = resolve(dataclasses.replace(
+        preset("smoke"), agent="ours", expert=str(expert_file), steps_per_epoch=spe,
+        memory_refresh=4, run_dir=str(tmp_path / "run")), backend=parallel.backend())
+    rank = {m: i for i, m in enumerate(ORDER)}
+
+    def module(frame) -> str | None:
+        name = frame.f_globals.get("__name__", "")
+        return _module_of(name) if name.startswith("sgrl.") else None
+
+    calls: dict[tuple[str, str], str] = {}
+
+    def profile(frame, event, arg):
+        if event != "call" or (callee := module(frame)) is None:
+            return
+        caller = frame.f_back
+        while caller is not None and module(caller) is None:  # (through jax, numpy, ...)
+            caller = caller.f_back
+        if caller is not None and module(caller) != callee:
+            calls.setdefault((module(caller), callee), frame.f_code.co_name)
+
+    run = Run(cfg)
+    try:
+        run.actor.start()
+        log = MetricsLog(run.run_dir, resume_epoch=0)
+        for epoch in range(2):  # epoch 0 compiles everything; epoch 1's end is followed
+            run.refresh_memory()
+            for t in range(spe):
+                if epoch == 1 and t == spe - 4:
+                    sys.setprofile(profile)
+                run.collect()
+                run.learn()
+            try:
+                lines = run.finish_epoch(epoch, 0.0, 0.0, log)
+            finally:
+                sys.setprofile(None)
+    finally:
+        run.close()
+    assert lines and run.updates > 0
+    edges = set(calls)
+    # The path the docs describe is the one taken.
+    for edge in [("train", "actors"), ("actors", "envs"), ("evaluation", "compiled"),
+                 ("actors", "replay"), ("train", "replay"), ("train", "compiled"),
+                 ("train", "evaluation"), ("train", "logs")]:
+        assert edge in edges, f"{edge} not taken: {sorted(edges)}"
+    up = [f"sgrl.{a} calls sgrl.{b}.{calls[a, b]}" for a, b in sorted(edges)
+          if rank[b] >= rank[a]]
+    assert not up, "calls against docs/interfaces.md's layers: " + "; ".join(up)
