@@ -31,8 +31,8 @@ ARMS = ("dqn", "ours", "lfd", "ours-no-guidance", "ours-half-data", "ours-beta0.
         "dqn-ln", "beyond-idm3-balanced-ln", "beyond-idm3-balanced-td-ln",
         "beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln-gated",
         "beyond-idm3-balanced-td-ln-disc", "dqfd-idm", "dqfd-idm-kappa", "dqfd-idm-kappa-noln",
-        "dqfd-idm-quarter", "dqfd-idm-vf1", "dqfd-idm-vf1-noln",
-        "dqfd-idm-conf50",
+        "dqfd-idm-quarter", "dqfd-idm-vf1", "dqfd-idm-vf1-noln", "dqfd-idm-vf2-noln",
+        "dqfd-idm-vf3-noln", "dqfd-idm-conf50", "ours-ln", "ours-beta0.05-ln",
         "beyond-disc")
 """The study's arms, in the report's order: each is an agent of the registry
 (`sgrl.agents.REGISTRY`, which says what it is), trained under its own name."""

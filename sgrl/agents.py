@@ -95,11 +95,18 @@ REGISTRY: dict[str, Agent] = _entries(
          value_filter=1.0),
     _row("dqfd-idm-vf1-noln", "dqfd-idm-vf1 without the LayerNorm on φ", base="dqfd-idm-vf1",
          phi_norm="none"),
+    _row("dqfd-idm-vf2-noln", "dqfd-idm-vf1-noln, the label within two margins of the best "
+         "action", base="dqfd-idm-vf1-noln", value_filter=2.0),
+    _row("dqfd-idm-vf3-noln", "dqfd-idm-vf1-noln, the label within three margins of the best "
+         "action", base="dqfd-idm-vf1-noln", value_filter=3.0),
     _row("dqfd-idm-conf50", "dqfd-idm, an expert state imitated only where the inverse "
          "model gives its label probability ≥ ½", base="dqfd-idm", label_confidence=0.5),
     # The study's arms of the paper's method (results/study.md).
     _row("ours-beta0.05-half-data", "ours-half-data at β 0.05", base="ours-half-data",
          beta=0.05),
+    _row("ours-ln", "ours with LayerNorm on φ (the successor's fix of dead features)",
+         base="ours", phi_norm="layer"),
+    _row("ours-beta0.05-ln", "ours-ln at β 0.05", base="ours-ln", beta=0.05),
     _row("ours-frozen", "ours, the extractor never trains (TPG off)", base="ours",
          tpg_weight=0.0),
     _row("ours-const-g", "ours with g = 1/√V and β = 0: the factorized head alone",
