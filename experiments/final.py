@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import tyro
 
-from experiments import cli, stats, study_grid
+from experiments import cli, stats, study_grid, study_report
 from experiments.report import ANCHORS, digits_of
 from experiments.study_grid import STAGES
 from sgrl.logs import read_metrics
@@ -140,7 +140,7 @@ def load_final_units(results: Path, freeze: dict[str, Any], frozen: str | None,
                 u = dict(task=task, arm=arm, seed=seed, commit=info.get("commit"),
                          curve=curve, auc=float(np.mean(curve)),
                          final=float(np.mean(curve[-5:])),
-                         wall_s=info.get("wall_s_this_call"))
+                         wall_s=info.get("wall_s_this_call"), **study_report.evaluations(d))
                 why = []
                 if frozen is None:
                     why.append("no frozen_commit")
@@ -184,8 +184,15 @@ def analyse(units: list[dict], freeze: dict[str, Any]) -> dict[str, Any]:
                               "final": [u["final"] for u in us],
                               "commits": [u["commit"] for u in us],
                               "wall_s": [u["wall_s"] for u in us]})
+    by = {("final", u["task"], u["arm"]): [] for u in units}
+    for u in sorted(units, key=lambda u: u["seed"]):
+        by["final", u["task"], u["arm"]].append(u)
+    secondary_arms = tuple(a for a in freeze.get("secondary", ()) if a != freeze.get("paper"))
+    tables = study_report.paper_tables(by, method, freeze.get("paper", "ours"), stage="final",
+                                       arms=("dqn", "ours", *secondary_arms))
     return {"method": method, "predicted": freeze.get("predicted", {}), "alpha": alpha,
-            "tests": tests, **decision, "secondary": secondary, "cells": cells}
+            "tests": tests, **decision, "secondary": secondary, "cells": cells,
+            "tables": tables}
 
 
 def _p(p) -> str:
@@ -240,6 +247,7 @@ def markdown(report: dict[str, Any]) -> str:
                 out.append(f"| `{arm}` | {task} | {d['n_a']}/{d['n_b']} | {d['diff']:{f}} "
                            f"[{lo:{f}}, {hi:{f}}] | {_p(d['welch_p'])} | {_p(d['perm_p'])} |")
         out.append("")
+    out += study_report.tables_markdown(report["tables"])
     out += ["## Every unit", "", "| task | arm | seeds | AUC | final | wall s |",
             "|---|---|---|---|---|---|"]
     for c in report["cells"]:

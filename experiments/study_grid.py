@@ -89,6 +89,7 @@ SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""
 FREEZE: dict | None = None
 """The method's frozen final test (`experiments.final`), or None before the freeze:
-{"method": arm, "secondary": (arms), "predicted": {task: "faster" | "slower" | "not told
-apart"}, "alpha": 0.05}. Set once, in the commit that becomes ``frozen_commit``, and never
+{"method": arm, "paper": the paper's method's arm (Table 1's `ours` row and Table 2),
+"secondary": (arms, the paper's arm among them), "predicted": {task: "faster" | "slower" |
+"not told apart"}, "alpha": 0.05}. Set once, in the commit that becomes ``frozen_commit``, and never
 changed after the first final unit runs: a change is a new freeze on new seeds (110–119)."""

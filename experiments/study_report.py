@@ -185,7 +185,7 @@ def stage_of(seed: int) -> str:
     return next((name for name, seeds in STAGES.items() if seed in seeds), "other")
 
 
-def _evaluations(unit: Path) -> dict[str, Any]:
+def evaluations(unit: Path) -> dict[str, Any]:
     """A unit's test-time scores (one seed each): best model, memory kept, self-taught."""
     out: dict[str, Any] = {}
     if (unit / "eval_best.json").exists():
@@ -232,7 +232,7 @@ def load_units(results: Path) -> list[dict[str, Any]]:
                           actions_late=_late_actions(late),
                           epoch_time=float(np.sum([m["epoch_time"] for m in lines])),
                           wall_s=info.get("wall_s_this_call"),
-                          **_evaluations(info_path.parent)))
+                          **evaluations(info_path.parent)))
     return units
 
 
@@ -265,13 +265,13 @@ def _entry(us: list[dict], value) -> dict[str, Any] | None:
 
 
 def paper_tables(by: dict[tuple[str, str, str], list[dict]],
-                 successor: str | None = None, paper: str = "ours") -> dict[str, Any]:
-    """Table 1 (best model of `TABLE_ARMS` and of `successor`; the self-taught policy),
-    Table 2 (part of the memory at test time) and the learning speed against `dqn`, from
-    `TABLE_STAGE`'s units. `paper` (one of ``PAPER_CANDIDATES``) stands in for `ours`,
-    and its ``HALF_DATA`` arm for `ours-half-data`."""
-    stage = TABLE_STAGE
-    stand_in = {"ours": paper, "ours-half-data": HALF_DATA[paper]}
+                 successor: str | None = None, paper: str = "ours", stage: str = TABLE_STAGE,
+                 arms: tuple[str, ...] = TABLE_ARMS) -> dict[str, Any]:
+    """Table 1 (best model of `arms` and of `successor`; the self-taught policy), Table 2
+    (part of the memory at test time) and the learning speed against `dqn`, from `stage`'s
+    units. `paper` (an arm of the paper's method) stands in for `ours`, and its
+    ``HALF_DATA`` arm, where it has one, for `ours-half-data`."""
+    stand_in = {"ours": paper, "ours-half-data": HALF_DATA.get(paper, "ours-half-data")}
     tasks = [t for t in TASK_NAMES if any(k[:2] == (stage, t) for k in by)]
 
     def rows(named_values):

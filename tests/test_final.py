@@ -23,7 +23,7 @@ def _units(effect: dict[str, float], n: int = 10, seed: int = 0) -> list[dict]:
             for s in final.SEEDS[:n]:
                 auc = float(rng.normal(shift, 1.0))
                 out.append(dict(task=task, arm=arm, seed=s, commit="abc", curve=[auc] * 3,
-                                auc=auc, final=auc, wall_s=1.0))
+                                auc=auc, final=auc, wall_s=1.0, best=auc + 100.0))
     return out
 
 
@@ -132,6 +132,12 @@ def test_final_json_has_the_issues_shape_and_rebuilds_the_markdown(tmp_path, mon
     md = (tmp_path / "out" / "final.md").read_text()
     assert "**reached**" in md and md.count("**faster**") == len(TASK_NAMES)
     assert all((tmp_path / "out" / f"final_{t}.png").exists() for t in TASK_NAMES)
+    # Table 1 from the final units' best models, the paper's rows beside.
+    table1 = report["tables"]["table1"]
+    assert set(table1) == {"dqn", "m"} and table1["m"]["basic"]["n"] == 10
+    best = np.mean([u["best"] for u in units if u["arm"] == "m" and u["task"] == "basic"])
+    assert table1["m"]["basic"]["mean"] == pytest.approx(best)
+    assert "### Table 1: best-model score" in md and "| paper: dqn | 82.5 |" in md
 
 
 def test_before_the_freeze_the_report_says_so(tmp_path, monkeypatch):
