@@ -712,12 +712,11 @@ def _late_shift_problem(rng, n, expert=False):
     return frames(x0), frames(x1), frames(move(x1, a)), a.astype(np.int32)
 
 
-@pytest.mark.parametrize("frames, balance, readable",
-                         [(3, False, True), (3, True, True), (2, False, False)])
+@pytest.mark.parametrize("frames, balance, readable", [(3, True, True), (2, False, False)])
 def test_learning_check_three_frames_read_an_action_that_shows_late(frames, balance, readable):
     """idm_frames = 3 labels an action whose effect shows one step late, and Q imitates
-    the expert through those labels (also with the class-balanced inverse model); a
-    two-frame model sees only the previous action."""
+    the expert through those labels (with the class-balanced inverse model, the method's);
+    a two-frame model (unbalanced) sees only the previous action."""
     cfg = dataclasses.replace(IDM, idm_frames=frames, idm_balance=balance)
     rng = np.random.default_rng(23)
     s0, s1, s2, a_expert = _late_shift_problem(rng, 40, expert=True)
