@@ -67,6 +67,8 @@ def _row(name, summary, head=None, base=None, **overrides):
 
 
 _IDM3 = dict(imitation="idm", idm_frames=3, idm_balance=True)
+# The study's successor, beyond-idm3-balanced-td-ln, as overrides of dqn.
+_SUCCESSOR = dict(imitation_scale="td", phi_norm="layer", **_IDM3)
 
 REGISTRY: dict[str, Agent] = _entries(
     # The paper's agents (Table 1).
@@ -82,25 +84,30 @@ REGISTRY: dict[str, Agent] = _entries(
     # sgrl's method (docs/method.md, "sgrl's method: `dqfd-idm`").
     _row("dqfd-idm", "dqn and DQfD's margin loss on the expert's states, labelled by a "
          "class-balanced inverse model of the agent's own steps (3 frames), the margin in "
-         "TD's units, φ with LayerNorm", base="dqn", imitation_scale="td", phi_norm="layer",
+         "TD's units, a state imitated only where the agent's Q rates its label within two "
+         "margins of its best action", base="dqn", imitation_scale="td", value_filter=2.0,
          **_IDM3),
-    _row("dqfd-idm-kappa", "dqfd-idm, λ weighed by the inverse model's chance-corrected "
-         "balanced accuracy on the agent's batch", base="dqfd-idm", imitation_trust="kappa"),
+    # The method's development arms (results/study_notes_dev.md): most are the study's
+    # successor, beyond-idm3-balanced-td-ln, with one change.
+    _row("dqfd-idm-kappa", "the successor (beyond-idm3-balanced-td-ln), λ weighed by the "
+         "inverse model's chance-corrected balanced accuracy on the agent's batch",
+         base="dqn", imitation_trust="kappa", **_SUCCESSOR),
     _row("dqfd-idm-kappa-noln", "dqfd-idm-kappa without the LayerNorm on φ",
          base="dqfd-idm-kappa", phi_norm="none"),
-    _row("dqfd-idm-quarter", "dqfd-idm with a quarter of a batch of expert pairs per "
-         "update (a cheaper form)", base="dqfd-idm", imitation_pairs=0.25),
-    _row("dqfd-idm-vf1", "dqfd-idm, an expert state imitated only where the agent's Q "
-         "rates its label within one margin of the best action", base="dqfd-idm",
-         value_filter=1.0),
+    _row("dqfd-idm-quarter", "the successor with a quarter of a batch of expert pairs per "
+         "update (a cheaper form)", base="dqn", imitation_pairs=0.25, **_SUCCESSOR),
+    _row("dqfd-idm-vf1", "the successor, an expert state imitated only where the agent's Q "
+         "rates its label within one margin of the best action", base="dqn",
+         value_filter=1.0, **_SUCCESSOR),
     _row("dqfd-idm-vf1-noln", "dqfd-idm-vf1 without the LayerNorm on φ", base="dqfd-idm-vf1",
          phi_norm="none"),
     _row("dqfd-idm-vf2-noln", "dqfd-idm-vf1-noln, the label within two margins of the best "
-         "action", base="dqfd-idm-vf1-noln", value_filter=2.0),
+         "action (the config of dqfd-idm)", base="dqfd-idm-vf1-noln", value_filter=2.0),
     _row("dqfd-idm-vf3-noln", "dqfd-idm-vf1-noln, the label within three margins of the best "
          "action", base="dqfd-idm-vf1-noln", value_filter=3.0),
-    _row("dqfd-idm-conf50", "dqfd-idm, an expert state imitated only where the inverse "
-         "model gives its label probability ≥ ½", base="dqfd-idm", label_confidence=0.5),
+    _row("dqfd-idm-conf50", "the successor, an expert state imitated only where the inverse "
+         "model gives its label probability ≥ ½", base="dqn", label_confidence=0.5,
+         **_SUCCESSOR),
     # The study's arms of the paper's method (results/study.md).
     _row("ours-beta0.05-half-data", "ours-half-data at β 0.05", base="ours-half-data",
          beta=0.05),
@@ -145,7 +152,7 @@ REGISTRY: dict[str, Agent] = _entries(
     _row("beyond-idm3-balanced-ln", "beyond-idm3-balanced with LayerNorm on φ",
          base="beyond-idm3-balanced", phi_norm="layer"),
     _row("beyond-idm3-balanced-td-ln", "beyond-idm3-balanced-td with LayerNorm on φ (the "
-         "config of dqfd-idm)", base="beyond-idm3-balanced-td", phi_norm="layer"),
+         "study's successor)", base="beyond-idm3-balanced-td", phi_norm="layer"),
     _row("beyond-idm3-balanced-td-ln-decay", "beyond-idm3-balanced-td-ln, λ falling to 0 "
          "over the first 1,000 updates", base="beyond-idm3-balanced-td-ln",
          imitation_decay=1000),

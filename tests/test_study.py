@@ -337,8 +337,12 @@ def test_every_arm_resolves_to_its_own_choices():
     ln = cfgs["beyond-idm3-balanced-td-ln"]
     assert (ln.agent, ln.imitation_scale, ln.phi_norm) == ("beyond-idm3-balanced-td-ln", "td",
                                                            "layer")
-    # sgrl's method by name: the same config as the study's successor.
-    assert dataclasses.replace(cfgs["dqfd-idm"], agent=ln.agent, run_dir=ln.run_dir) == ln
+    # sgrl's method by name: the development arm it was chosen from, the successor without
+    # LayerNorm and with the value filter at two margins.
+    vf2 = cfgs["dqfd-idm-vf2-noln"]
+    assert dataclasses.replace(cfgs["dqfd-idm"], agent=vf2.agent, run_dir=vf2.run_dir) == vf2
+    assert dataclasses.replace(vf2, phi_norm="layer", value_filter=0.0, agent=ln.agent,
+                               run_dir=ln.run_dir) == ln
     decay = cfgs["beyond-idm3-balanced-td-ln-decay"]
     assert ln.imitation_decay == 0 and decay == dataclasses.replace(
         ln, imitation_decay=1000, agent=decay.agent, run_dir=decay.run_dir)
