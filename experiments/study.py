@@ -215,11 +215,20 @@ def _units(args: Args) -> tuple[list[tuple[str, str, int]], dict, Path]:
     except ValueError:
         raise ConfigError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     if args.stage == "final" or any(s in STAGES["final"] for s in seeds):
+        if args.arms == "all":  # the final stage's grid is the frozen one
+            from experiments.study_grid import FREEZE
+
+            arms = list(_final_arms(FREEZE)) if FREEZE else arms
         _check_final(arms)
     units = [(t, a, s) for t in tasks for s in seeds for a in arms]
     configs = {u: unit_config(*u, root=Path(args.root), base=args.preset,
                               expert_dir=Path(args.expert_dir)) for u in units}
     return units, configs, Path(args.results)
+
+
+def _final_arms(freeze: dict) -> tuple[str, ...]:
+    """`dqn`, the frozen method and the secondary arms, in the order units run."""
+    return ("dqn", freeze["method"], *freeze.get("secondary", ()))
 
 
 def _check_final(arms) -> None:
@@ -231,7 +240,7 @@ def _check_final(arms) -> None:
         raise ConfigError("the final stage (seeds 100–109) runs only after the method's "
                           "freeze: set experiments.study_grid.FREEZE in a commit of its own first "
                           "(docs/method.md, \"Development and the final test\")")
-    allowed = ("dqn", FREEZE["method"], *FREEZE.get("secondary", ()))
+    allowed = _final_arms(FREEZE)
     if extra := [a for a in arms if a not in allowed]:
         raise ConfigError(f"the final stage runs only the frozen arms ({', '.join(allowed)}); "
                           f"not {', '.join(extra)}")

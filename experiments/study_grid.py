@@ -87,7 +87,15 @@ the other seven are its "The loop's confirmation on defend_center". Each was wri
 of its units ran."""
 SCHEDULE = dict(epochs=30)
 """Overrides of the `cpu` preset for every unit (the module docstring says why)."""
-FREEZE: dict | None = None
+FREEZE: dict | None = {
+    "method": "dqfd-idm",
+    "paper": "ours-beta0.05-ln",
+    "secondary": ("dqn-ln", "ours-beta0.05-ln"),
+    "predicted": {"basic": "faster", "corridor": "not told apart",
+                  "defend_center": "not told apart", "health": "faster",
+                  "predict_position": "not told apart"},
+    "alpha": 0.05,
+}
 """The method's frozen final test (`experiments.final`), or None before the freeze:
 {"method": arm, "paper": the paper's method's arm (Table 1's `ours` row and Table 2),
 "secondary": (arms, the paper's arm among them), "predicted": {task: "faster" | "slower" |

@@ -159,3 +159,13 @@ def test_the_final_stage_runs_only_after_the_freeze_and_only_its_arms(monkeypatc
     monkeypatch.setattr(study_grid, "FREEZE", FREEZE)
     assert study.main(["run", "--stage", "final", "--arms", "ours", "--tasks", "basic"]) == 2
     assert "only the frozen arms" in capsys.readouterr().err
+
+
+def test_the_final_stage_defaults_to_the_frozen_arms(monkeypatch):
+    from experiments import study
+
+    monkeypatch.setattr(study_grid, "FREEZE", {"method": "dqfd-idm", "secondary": ("dqn-ln",)})
+    units, configs, _ = study._units(study.Args(stage="final", tasks="basic"))
+    assert sorted({arm for _, arm, _ in units}) == ["dqfd-idm", "dqn", "dqn-ln"]
+    assert sorted({seed for _, _, seed in units}) == list(final.SEEDS)
+    assert all(configs[u].agent == u[1] for u in units)
