@@ -184,3 +184,22 @@ def test_one_training_step_calls_down_the_layers_only(tmp_path, expert_file):
     up = [f"sgrl.{a} calls sgrl.{b}.{calls[a, b]}" for a, b in sorted(edges)
           if rank[b] >= rank[a]]
     assert not up, "calls against docs/interfaces.md's layers: " + "; ".join(up)
+
+
+def test_the_docs_name_every_module_in_its_layer():
+    """docs/interfaces.md's numbered layers hold every module of ORDER, and ORDER never
+    goes from a later layer back to an earlier one: the doc and this test say the same."""
+    import re
+
+    text = (ROOT / "docs" / "interfaces.md").read_text()
+    section = text.split("## Who imports whom", 1)[1].split("\n### ", 1)[0]
+    layers = re.split(r"\n(?=\d\. )", section)[1:]
+    layer_of = {}
+    for i, layer in enumerate(layers):
+        for name in re.findall(r"`([a-z_.]+)`", layer):
+            layer_of.setdefault(name, i)
+    missing = [m for m in ORDER if m not in layer_of and m != "kernels.__main__"]
+    assert not missing, f"docs/interfaces.md's layers do not name {missing}"
+    named = [m for m in ORDER if m in layer_of]
+    back = [b for a, b in zip(named, named[1:], strict=False) if layer_of[b] < layer_of[a]]
+    assert not back, f"ORDER and docs/interfaces.md's layers disagree at {back}"
