@@ -38,10 +38,11 @@ def test_normalize_anchors():
 # ------------------------------------------------------------------ end to end (slow)
 @pytest.fixture(scope="module")
 def paper_runs(expert_file, tmp_path_factory):
-    """`make paper` (smoke, basic, ours + dqn, 1 seed, 2 epochs) into a temporary root."""
+    """`make paper` (smoke, basic, ours, 1 seed, 2 epochs) into a temporary root: ours has
+    every file of Table 1 and Table 2 (the study's real unit covers another agent)."""
     root = tmp_path_factory.mktemp("paper")
     rc = paper.main(["--tasks", "basic", "--seeds", "1", "--preset", "smoke",
-                     "--agents", "ours,dqn", "--root", str(root),
+                     "--agents", "ours", "--root", str(root),
                      "--expert-dir", str(Path(expert_file).parent), "--eval-episodes", "3",
                      "--selfteach-steps", "10", "--no-plot"])
     assert rc == 0
@@ -57,7 +58,7 @@ def test_report_matches_its_sources(paper_runs, tmp_path, monkeypatch, capsys):
     for name in ("curves_basic.png", "table1.md", "table2.md", "aggregate.md"):
         assert (out / name).stat().st_size > 0, name
     t1, t2 = tables["table1"], tables["table2"]
-    for agent in ("ours", "dqn"):
+    for agent in ("ours",):
         run = paper_runs / "basic" / agent
         best = json.loads((run / "eval_best.json").read_text())
         assert best["episodes"] == 3 and np.shape(best["returns"]) == (1, 3)
@@ -93,7 +94,7 @@ def test_report_matches_its_sources(paper_runs, tmp_path, monkeypatch, capsys):
     again = report.report(report.Args(runs=str(paper_runs), out=str(out), episodes=3))
     assert again["table1"] == t1
     capsys.readouterr()
-    assert paper.main(["--tasks", "basic", "--preset", "smoke", "--agents", "ours,dqn",
+    assert paper.main(["--tasks", "basic", "--preset", "smoke", "--agents", "ours",
                        "--root", str(paper_runs.parent), "--eval-episodes", "3",
                        "--selfteach-steps", "10"]) == 0
     assert "finished (2 epochs)" in capsys.readouterr().out
