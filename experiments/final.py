@@ -235,7 +235,10 @@ def markdown(report: dict[str, Any]) -> str:
                    f"{report['predicted'].get(task, '—')} |")
     out += ["", "The goal (faster on all five): " + (
         "**reached**." if report["goal"] else "not reached." if report["complete"]
-        else "pending (not every task has its seeds)."), ""]
+        else "pending (not every task has its seeds)."), "",
+            "The configuration, why each of its parts, the predictions and what development "
+            "ruled out: docs/method.md (\"sgrl's method\", \"Development and the final "
+            "test\") and results/study_notes_dev.md (seeds 0–9, exploratory).", ""]
     if report["secondary"]:
         out += ["## Exploratory: the secondary arms − `dqn` (no correction)", "",
                 "| arm | task | n | diff [Welch 95%] | Welch p | perm. p |",
