@@ -112,19 +112,25 @@ def config_matches(unit_dir: Path, expected: dict[str, Any]) -> list[str]:
     return sorted(k for k in keys if got.get(k) != expected.get(k))
 
 
+def frozen_config(task: str, arm: str, seed: int, **unit_kwargs) -> dict[str, Any]:
+    """A final unit's config as the frozen grid gives it and the trainer records it on a
+    CPU: the study's ``unit_config``, resolved for the CPU backend (which fills the fields
+    left to the backend, such as ``memory_refresh``). ``unit_kwargs`` go to ``unit_config``
+    (the tests' root, preset and expert directory)."""
+    from experiments.study import unit_config
+    from sgrl.config import resolve
+
+    return json.loads(resolve(unit_config(task, arm, seed, **unit_kwargs),
+                              backend="cpu").to_json())
+
+
 def load_final_units(results: Path, freeze: dict[str, Any], frozen: str | None,
                      expected_config=None, repo: Path = Path(".")):
     """The final units of ``freeze``'s arms: (counted, excluded), each a list of dicts
     (task, arm, seed, commit, auc, final, curve; excluded ones with ``why``).
-    ``expected_config(task, arm, seed)`` gives the frozen config as a dict (default: the
-    study's ``unit_config``)."""
-    if expected_config is None:
-        import dataclasses
-
-        from experiments.study import unit_config
-
-        def expected_config(task, arm, seed):
-            return dataclasses.asdict(unit_config(task, arm, seed))
+    ``expected_config(task, arm, seed)`` gives the frozen config as a dict (default:
+    ``frozen_config``)."""
+    expected_config = expected_config or frozen_config
 
     arms = ("dqn", freeze["method"], *freeze.get("secondary", ()))
     counted, excluded = [], []

@@ -401,6 +401,12 @@ def test_a_real_unit_trains_copies_its_files_and_is_skipped_next_time(tmp_path, 
     assert [m["epoch"] for m in lines] == [0, 1]
     config = json.loads((unit / "config.json").read_text())
     assert (config["similarity"], config["guidance_space"]) == ("pixels", "pixels")
+    # The final test's integrity check reads the config the trainer wrote as the grid's.
+    from experiments import final
+
+    assert final.config_matches(unit, final.frozen_config(
+        "basic", "beyond-pixel-guidance", 0, root=tmp_path / "runs", base="smoke",
+        expert_dir=expert_file.parent)) == []
     assert any(m["guidance_mean"] != 0 for m in lines)  # the pixel guidance reached the replay
     info = json.loads((unit / "unit.json").read_text())
     assert info["expert_sha256"]
