@@ -208,10 +208,13 @@ def _late_actions(late: list[dict]) -> list[float] | None:
 
 def load_units(results: Path) -> list[dict[str, Any]]:
     """Every finished unit: its task, arm, seed, stage, curve, last-epoch diagnostics and
-    test-time evaluations (where it has them)."""
+    test-time evaluations (where it has them). The final stage's units are not among them:
+    their one report is `experiments.final`'s (results/final.md)."""
     units = []
     for info_path in sorted(results.glob("*/*/seed*/unit.json")):
         info = json.loads(info_path.read_text())
+        if stage_of(info["seed"]) == "final":
+            continue
         lines = sorted(read_metrics(info_path.parent / "metrics.jsonl"),
                        key=lambda m: m["epoch"])
         if not lines:
@@ -403,7 +406,8 @@ def coverage_markdown(c: dict[str, Any]) -> list[str]:
     cols = [(t, s) for t in c["tasks"] for s in used]  # (stages no unit has yet left out)
     out = ["## What the grid holds", "",
            "Finished seeds per arm, task and stage (screening: 3 seeds of every arm on both "
-           "tasks; confirmation: 10 of the arms that matter; — : none yet).", "",
+           "tasks; confirmation: 10 of the arms that matter; — : none yet). The final "
+           "stage's units (seeds 100–109) are reported in results/final.md alone.", "",
            "| arm | " + " | ".join(f"{t} `{s}`" for t, s in cols) + " |",
            "|---|" + "---:|" * len(cols)]
     for arm, per in c["n"].items():

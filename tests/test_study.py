@@ -118,6 +118,12 @@ def _write_unit(root: Path, task: str, arm: str, seed: int, curve, best=None,
         (d / "eval_best.json").write_text(json.dumps({"per_seed_mean": [best]}))
 
 
+def test_the_final_stages_units_are_left_to_the_final_report(tmp_path):
+    for seed in (0, 10, 100):
+        _write_unit(tmp_path, "basic", "dqn", seed, [1.0] * 3)
+    assert sorted(u["seed"] for u in study_report.load_units(tmp_path)) == [0, 10]
+
+
 def test_the_guidance_reward_is_beta_times_r_i_where_the_weight_is_fixed(tmp_path):
     for arm, cfg in (("ours", {"beta": 0.5, "guidance_scale": "fixed"}),
                      ("ours-l2", {"beta": 0.5}),  # a config from before the field: fixed
