@@ -13,9 +13,6 @@ MAX_BYTES = 40_000
 DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
 NOTES = sorted((ROOT / "results").glob("study_notes*.md"))
 CODE = sorted(p for d in ("sgrl", "experiments", "tests") for p in (ROOT / d).rglob("*.py"))
-# Written by `make final-report` once the final test's units exist (docs/method.md,
-# "Development and the final test"): named before they are made.
-NOT_YET_MADE = {"results/final.md", "results/final.json", "results/final/frozen_commit"}
 COMMIT_STORY = re.compile(r"commits? `?[0-9a-f]{7}")
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 REPO_PATH = re.compile(r"`((?:docs|results)/[\w./-]+)`|\b((?:docs|results)/[\w/-]+\.md)\b")
@@ -41,7 +38,7 @@ def test_every_link_and_repo_path_in_the_docs_exists():
                 missing.append(f"{_rel(doc)}: ]({target})")
         for path in (a or b for a, b in REPO_PATH.findall(text)):
             path = path.rstrip(".")
-            if path not in NOT_YET_MADE and not (ROOT / path).exists():
+            if not (ROOT / path).exists():
                 missing.append(f"{_rel(doc)}: {path}")
     assert not missing, "paths that do not exist: " + "; ".join(missing)
 
