@@ -255,10 +255,15 @@ def test_the_best_models_memory_is_encoded_by_the_best_encoder(reference):
 def test_a_checkpoint_from_before_envs_per_seed_resumes_exactly(reference, tmp_path,
                                                                  expert_file):
     """A run written by an older sgrl (no `envs_per_seed` in config.json, the
-    pending guidance state as [S, H]) is resumed, here extended by an epoch, exactly."""
+    pending guidance state as [S, H]) is resumed exactly: the reference run's copy, its
+    last checkpoint dropped and the one after epoch 1 rewritten in the old format."""
+    import shutil
+
     run = tmp_path / "old"
-    run_exp(smoke(run, expert_file, "--seeds", "2", "--epochs", "2"))
+    shutil.copytree(reference, run)
+    shutil.rmtree(run / "checkpoints" / "72")
     cfg = json.loads((run / "config.json").read_text())
+    cfg["run_dir"] = str(run)  # (the copy's own directory)
     del cfg["envs_per_seed"]
     (run / "config.json").write_text(json.dumps(cfg))
     meta = run / "checkpoints" / "48" / "host" / "metadata"
