@@ -190,9 +190,7 @@ def analyse(units: list[dict], freeze: dict[str, Any]) -> dict[str, Any]:
                               "final": [u["final"] for u in us],
                               "commits": [u["commit"] for u in us],
                               "wall_s": [u["wall_s"] for u in us]})
-    by = {("final", u["task"], u["arm"]): [] for u in units}
-    for u in sorted(units, key=lambda u: u["seed"]):
-        by["final", u["task"], u["arm"]].append(u)
+    by = study_report.cells([dict(u, stage="final") for u in units])
     secondary_arms = tuple(a for a in freeze.get("secondary", ()) if a != freeze.get("paper"))
     tables = study_report.paper_tables(by, method, freeze.get("paper", "ours"), stage="final",
                                        arms=("dqn", "ours", *secondary_arms))

@@ -23,7 +23,7 @@ class Timers:
     """The epoch's wall time per `TIMERS` name, in seconds (reported, never read)."""
 
     def __init__(self):
-        self.seconds = dict.fromkeys(TIMERS, 0.0)
+        self.reset()
 
     def reset(self) -> None:
         self.seconds = dict.fromkeys(TIMERS, 0.0)
